@@ -1,0 +1,68 @@
+"""`tileloc bench NAME`: benchmarks registered in the `tileloc.benches` entry-point group.
+
+A benchmark returns a flat-ish dict of figures; this command prints it as JSON (`--json`) or as a
+table. Speed claims live here, never in timed unit tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any
+
+from tileloc.runtime.cli import Command
+
+
+@dataclass(frozen=True)
+class Bench:
+    help: str
+    run: Callable[[argparse.Namespace], dict[str, Any]]
+    add_arguments: Callable[[argparse.ArgumentParser], None] = field(default=lambda parser: None)
+
+
+def _benches() -> dict[str, Any]:
+    return {ep.name: ep for ep in entry_points(group="tileloc.benches")}
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", nargs="?", help=f"which benchmark: {', '.join(sorted(_benches())) or 'none'}")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    # Each benchmark may add its own options; they are parsed leniently.
+    parser.add_argument("extra", nargs=argparse.REMAINDER, help="options of the benchmark itself")
+
+
+def format_table(figures: dict[str, Any], indent: str = "") -> str:
+    lines = []
+    for key, value in figures.items():
+        if isinstance(value, dict):
+            lines.append(f"{indent}{key}:")
+            lines.append(format_table(value, indent + "  "))
+        elif isinstance(value, float):
+            lines.append(f"{indent}{key:<28} {value:.4g}")
+        else:
+            lines.append(f"{indent}{key:<28} {value}")
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    benches = _benches()
+    if not args.name or args.name not in benches:
+        known = ", ".join(sorted(benches)) or "none installed"
+        print(f"tileloc bench: name one benchmark: {known}")
+        return 2 if args.name else 0
+    bench: Bench = benches[args.name].load()
+    parser = argparse.ArgumentParser(prog=f"tileloc bench {args.name}")
+    bench.add_arguments(parser)
+    own = parser.parse_args(args.extra)
+    merged = argparse.Namespace(**{**vars(args), **vars(own)})
+    figures = bench.run(merged)
+    print(json.dumps(figures) if args.json else format_table(figures))
+    return 0
+
+
+BENCH = Command(help="run a benchmark and print its figures", run=_run, add_arguments=_add_arguments)

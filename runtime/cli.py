@@ -1,0 +1,99 @@
+"""The `tileloc` command line: subcommands are entry points of the `tileloc.commands` group.
+
+The runtime names no driver, simulator or tool module: `pyproject.toml` registers them, so adding a
+tool never edits this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its one-line help, how it adds its arguments, and what it runs (exit code)."""
+
+    help: str
+    run: Callable[[argparse.Namespace], int]
+    add_arguments: Callable[[argparse.ArgumentParser], None] = field(default=lambda parser: None)
+    description: str | None = None
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--config FILE` and repeated `--set dotted.key=value`: on every command."""
+    parser.add_argument("--config", metavar="FILE", help="YAML file merged over the packaged defaults")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config key, value parsed as YAML (repeatable), e.g. --set camera.fps=50",
+    )
+
+
+def _load_commands() -> dict[str, Command | Exception]:
+    commands: dict[str, Command | Exception] = {}
+    for ep in sorted(entry_points(group="tileloc.commands"), key=lambda e: e.name):
+        try:
+            obj = ep.load()
+            if not isinstance(obj, Command):
+                raise TypeError(f"entry point {ep.value} is a {type(obj).__name__}, not a tileloc Command")
+            commands[ep.name] = obj
+        except Exception as exc:  # a broken plug-in must not take the whole CLI down
+            commands[ep.name] = exc
+    return commands
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tileloc",
+        description="Guaranteed localization on a floor of identical tiles, as a Zenoh robot runtime.",
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, cmd in _load_commands().items():
+        if isinstance(cmd, Exception):
+            p = sub.add_parser(name, help=f"(unavailable: {cmd})")
+            p.set_defaults(_broken=cmd)
+            continue
+        p = sub.add_parser(name, help=cmd.help, description=cmd.description or cmd.help)
+        add_config_arguments(p)
+        cmd.add_arguments(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def setup_logging(verbosity: int) -> None:
+    level = logging.WARNING - 10 * min(verbosity + 1, 2)
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_broken", None) is not None:
+        print(f"tileloc {args.command}: cannot load this command: {args._broken}", file=sys.stderr)
+        return 2
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 0 if args.command is None else 2
+    setup_logging(args.verbose)
+    from tileloc.runtime.config import ConfigError
+
+    try:
+        return int(args._run(args) or 0)
+    except ConfigError as exc:
+        print(f"tileloc {args.command}: config error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

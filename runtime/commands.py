@@ -1,0 +1,176 @@
+"""The runtime's own subcommands: run, up, router, echo, keys, config."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import queue
+import signal
+import sys
+import time
+
+from tileloc.runtime.cli import Command
+from tileloc.runtime.config import config_from_args, dump_yaml
+
+
+def _run(args: argparse.Namespace) -> int:
+    from tileloc.runtime.node import resolve_node
+    from tileloc.runtime.realtime import run_node_process
+
+    config = config_from_args(args)
+    try:
+        node_cls = resolve_node(args.node)
+    except LookupError as exc:
+        print(f"tileloc run: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return run_node_process(node_cls, config)
+    except ConnectionError as exc:
+        print(f"tileloc run {args.node}: {exc}", file=sys.stderr)
+        return 1
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("node", help="registered node name (see `tileloc up --help`) or module:Class")
+
+
+RUN = Command(help="run one node as a process (connects to the router)", run=_run, add_arguments=_run_args)
+
+
+def _up(args: argparse.Namespace) -> int:
+    from tileloc.runtime.node import resolve_node
+    from tileloc.runtime.supervisor import Supervisor
+
+    config = config_from_args(args)
+    nodes = args.nodes or config.nodes
+    for spec in nodes:  # fail before starting anything
+        try:
+            resolve_node(spec)
+        except LookupError as exc:
+            print(f"tileloc up: {exc}", file=sys.stderr)
+            return 2
+    sup = Supervisor(config, nodes, router=not args.no_router, verbose=args.verbose)
+    return asyncio.run(sup.run())
+
+
+def _up_args(p: argparse.ArgumentParser) -> None:
+    from importlib.metadata import entry_points
+
+    names = ", ".join(sorted(ep.name for ep in entry_points(group="tileloc.nodes"))) or "none"
+    p.add_argument("nodes", nargs="*", help=f"nodes to start (default: config `nodes`); registered: {names}")
+    p.add_argument(
+        "--no-router", action="store_true", help="connect to an existing router instead of hosting one"
+    )
+
+
+UP = Command(
+    help="start a set of nodes as processes under a restarting supervisor", run=_up, add_arguments=_up_args
+)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from tileloc.runtime.zenoh_session import open_session
+
+    config = config_from_args(args)
+    session = open_session(config.zenoh, "router")
+    print(f"Zenoh router listening on {', '.join(config.zenoh.router_listen)}", flush=True)
+    stop = False
+
+    def on_signal(*_: object) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    while not stop:
+        time.sleep(0.2)
+    session.close()
+    return 0
+
+
+ROUTER = Command(help="host the Zenoh router the nodes connect to (on the robot: its own unit)", run=_router)
+
+
+def _echo(args: argparse.Namespace) -> int:
+    from tileloc.runtime.keys import PREFIX, message_type, path_of
+    from tileloc.runtime.messages import DecodeError, decode, to_json_dict
+    from tileloc.runtime.zenoh_session import ZenohBus, open_session
+
+    config = config_from_args(args)
+    rid = config.robot.id
+    expr = args.key if args.key.startswith(PREFIX + "/") else f"{PREFIX}/{rid}/{args.key}"
+    try:
+        bus = ZenohBus(open_session(config.zenoh, wait_s=args.wait))
+    except ConnectionError as exc:
+        print(f"tileloc echo: {exc}", file=sys.stderr)
+        return 1
+    inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=1000)
+
+    def on_payload(k: str, payload: bytes) -> None:
+        try:
+            inbox.put_nowait((k, payload))
+        except queue.Full:
+            pass
+
+    bus.subscribe(expr, on_payload)
+    seen = 0
+    deadline = time.monotonic() + args.timeout if args.timeout else None
+    try:
+        while args.count == 0 or seen < args.count:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            try:
+                k, payload = inbox.get(timeout=min(left, 0.5) if left is not None else 0.5)
+            except queue.Empty:
+                continue
+            try:
+                path = path_of(rid, k)
+                msg = decode(payload, message_type(path))
+                line = {"key": k, "msg": to_json_dict(msg)}
+            except (DecodeError, KeyError, ValueError) as exc:
+                print(json.dumps({"key": k, "rejected": str(exc)}), file=sys.stderr, flush=True)
+                continue
+            print(json.dumps(line), flush=True)
+            seen += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.close()
+    return 0 if seen or not args.count else 1
+
+
+def _echo_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "key", help="key path under tileloc/<robot_id>/ (wildcards allowed: health/*), or a full key"
+    )
+    p.add_argument("-n", "--count", type=int, default=0, help="stop after N messages (default: run until ^C)")
+    p.add_argument("--timeout", type=float, default=0.0, help="stop after S seconds")
+    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the router (default 5)")
+
+
+ECHO = Command(
+    help="print the decoded messages on a key, one JSON object a line", run=_echo, add_arguments=_echo_args
+)
+
+
+def _keys(args: argparse.Namespace) -> int:
+    from tileloc.runtime.keys import KEYS, PREFIX
+
+    config = config_from_args(args)
+    print("| key | message | what |\n|---|---|---|")
+    for path, (msg_type, what) in KEYS.items():
+        print(f"| `{PREFIX}/{config.robot.id}/{path}` | {msg_type.__name__} | {what} |")
+    return 0
+
+
+KEYS_CMD = Command(help="print the key-expression table", run=_keys)
+
+
+def _config(args: argparse.Namespace) -> int:
+    print(dump_yaml(config_from_args(args)), end="")
+    return 0
+
+
+CONFIG = Command(help="print the effective configuration (defaults, file, --set) as YAML", run=_config)

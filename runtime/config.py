@@ -1,0 +1,253 @@
+"""Typed configuration: one YAML file describes the robot; defaults ship in the package.
+
+The schema is the set of msgspec Structs below; each field's default *is* the packaged default
+(`tileloc config` prints them as YAML). A user file (`--config FILE`) and `--set dotted.key=value`
+overrides are merged over them; unknown keys and wrong types or ranges are errors that name the
+key and what was expected.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+import yaml
+
+Pos = Annotated[float, msgspec.Meta(gt=0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0)]
+PosInt = Annotated[int, msgspec.Meta(gt=0)]
+Prob = Annotated[float, msgspec.Meta(ge=0, le=1)]
+
+
+class ConfigError(ValueError):
+    """A config problem, worded for the person who wrote the file."""
+
+
+class Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    pass
+
+
+class RobotConfig(Section):
+    id: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_\-]+$")] = "saturn"
+    # True start pose [x_m, y_m, heading_rad] (the simulator starts here; the localizer's prior
+    # is this pose ± initial_bound unless start = "tile").
+    initial_pose: tuple[float, float, float] = (0.083, 0.083, 0.0)
+    initial_bound: tuple[NonNeg, NonNeg, NonNeg] = (0.02, 0.02, 0.05)
+    start: Literal["pose", "tile"] = "pose"
+    chassis_length_m: Pos = 0.70
+    chassis_width_m: Pos = 0.405
+    wheel_radius_m: Pos = 0.20
+    track_width_m: Pos = 0.405
+    # Skid steer turns as if the track were wider than the wheels are apart.
+    track_width_eff_m: Pos = 0.55
+    max_wheel_speed_m_s: Pos = 0.8
+
+
+class TilesConfig(Section):
+    size_m: Pos = 0.166
+    grout_m: NonNeg = 0.004
+    grout_dark: bool = True
+    texture: Literal["plain", "marble", "speckle"] = "marble"
+    stains: NonNeg = 0.0
+
+
+class CameraConfig(Section):
+    width: PosInt = 640
+    height: PosInt = 480
+    fps: Pos = 30.0
+    px_per_tile: Pos = 160.0
+    noise_std: NonNeg = 3.0
+    blur_px: NonNeg = 0.7
+    # Pinhole intrinsics [fx, fy, cx, cy] in px and OpenCV distortion [k1, k2, p1, p2, k3];
+    # empty means "ideal camera, centre of the image".
+    intrinsics: list[float] = []
+    distortion: list[float] = []
+    mount_offset_m: tuple[float, float] = (0.0, 0.0)
+    mount_yaw_rad: float = 0.0
+    # Hardware capture (drivers/camera): an OpenCV VideoCapture source.
+    device: str = "/dev/video0"
+    exposure: float | None = None
+    vision_method: Literal["primary", "hough"] = "primary"
+
+
+class CompassConfig(Section):
+    rate_hz: Pos = 50.0
+    noise_std_rad: NonNeg = 0.002
+    bias_rad: float = 0.0
+    # Guaranteed half-width of |measured − true heading| the localizer assumes.
+    bound_rad: Pos = 0.02
+
+
+class OdometryConfig(Section):
+    rate_hz: Pos = 50.0
+    noise_std_m_s: NonNeg = 0.005
+    slip: Prob = 0.02
+    quantum_m_s: NonNeg = 0.001
+    # Guaranteed bound on |measured − true speed| as a fraction of speed plus an absolute term.
+    bound_rel: NonNeg = 0.08
+    bound_abs_m_s: NonNeg = 0.02
+
+
+class LocalizerConfig(Section):
+    max_boxes: PosInt = 16
+    q_window: PosInt = 5
+    q_outliers: Annotated[int, msgspec.Meta(ge=0)] = 1
+    state_file: str = ""
+    state_period_s: Pos = 1.0
+    stale_input_s: Pos = 0.5
+
+
+class ControllerConfig(Section):
+    rate_hz: Pos = 20.0
+    # Lissajous setpoint x = cx + ax cos(ωt + φ), y = cy + ay sin(2(ωt + φ)), metres and rad/s.
+    centre_m: tuple[float, float] = (1.5, 1.0)
+    amplitude_m: tuple[float, float] = (1.2, 0.8)
+    omega_rad_s: Pos = 0.05
+    phase_rad: float = math.pi / 2
+    kp: NonNeg = 2.0
+    kd: NonNeg = 0.3
+    k_dist: NonNeg = 0.8
+    max_speed_m_s: Pos = 0.5
+    max_accel_m_s2: Pos = 1.0
+    stale_estimate_s: Pos = 0.2
+    wide_estimate_m: Pos = 0.05
+
+
+class CanConfig(Section):
+    interface: str = "virtual"
+    channel: str = "vcan0"
+    bitrate: PosInt = 500000
+    front_node_id: Annotated[int, msgspec.Meta(ge=1, le=127)] = 1
+    back_node_id: Annotated[int, msgspec.Meta(ge=1, le=127)] = 2
+    compass_base_id: Annotated[int, msgspec.Meta(ge=0, le=0x7FF)] = 0x100
+    deadman_s: Pos = 0.25
+    rate_hz: Pos = 100.0
+
+
+class ZenohConfig(Section):
+    # Nodes are clients of one router (the supervisor, or `tileloc router` on the robot).
+    mode: Literal["client", "peer", "router"] = "client"
+    connect: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    router_listen: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = []
+    multicast_scouting: bool = False
+    # Extra zenoh JSON5 config file (TLS, auth, ACL for the robot profile), merged last.
+    config_file: str = ""
+
+
+class SimConfig(Section):
+    duration_s: Pos = 60.0
+    seed: int = 0
+    scenario: str = "default"
+    physics_hz: Pos = 200.0
+
+
+class Config(Section):
+    robot: RobotConfig = msgspec.field(default_factory=RobotConfig)
+    tiles: TilesConfig = msgspec.field(default_factory=TilesConfig)
+    camera: CameraConfig = msgspec.field(default_factory=CameraConfig)
+    compass: CompassConfig = msgspec.field(default_factory=CompassConfig)
+    odometry: OdometryConfig = msgspec.field(default_factory=OdometryConfig)
+    localizer: LocalizerConfig = msgspec.field(default_factory=LocalizerConfig)
+    controller: ControllerConfig = msgspec.field(default_factory=ControllerConfig)
+    can: CanConfig = msgspec.field(default_factory=CanConfig)
+    zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
+    sim: SimConfig = msgspec.field(default_factory=SimConfig)
+    # The node set `tileloc up` starts, by registered node name.
+    nodes: list[str] = msgspec.field(default_factory=lambda: ["localizer", "controller"])
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any], where: str = "") -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value, f"{where}{key}.")
+        else:
+            out[key] = value
+    return out
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`a.b.c=VALUE` → {"a": {"b": {"c": VALUE}}}, VALUE parsed as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected dotted.key=value")
+    key, _, raw = text.partition("=")
+    parts = key.strip().split(".")
+    if not all(parts):
+        raise ConfigError(f"--set {text!r}: empty component in key {key!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(
+            f"--set {key}: value {raw!r} is not valid YAML ({exc.__class__.__name__})"
+        ) from None
+    tree: dict[str, Any] = {parts[-1]: value}
+    for part in reversed(parts[:-1]):
+        tree = {part: tree}
+    return tree
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such file") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: the top level must be a mapping of sections, not {type(data).__name__}")
+    return data
+
+
+def _explain(exc: msgspec.ValidationError) -> str:
+    # msgspec says e.g. "Expected `int`, got `str` - at `$.camera.width`"; speak in dotted keys.
+    text = str(exc)
+    msg, sep, at = text.rpartition(" - at `")
+    if not sep:
+        msg, at = text, ""
+    key = at.rstrip("`").removeprefix("$").lstrip(".")
+    if msg.startswith("Object contains unknown field"):
+        name = msg.split("`")[1]
+        return f"{key + '.' if key else ''}{name}: unknown key"
+    return f"{key}: {msg}" if key else msg
+
+
+def build(layers: list[dict[str, Any]]) -> Config:
+    """Validate the merge of `layers` (later wins) over the defaults."""
+    merged: dict[str, Any] = {}
+    for layer in layers:
+        merged = _merge(merged, layer)
+    try:
+        return msgspec.convert(merged, Config, strict=False)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(_explain(exc)) from None
+
+
+def load_config(
+    config_file: str | Path | None = None,
+    overrides: list[str] | None = None,
+    extra_layers: list[dict[str, Any]] | None = None,
+) -> Config:
+    """Defaults ← extra_layers (e.g. a scenario) ← config_file ← --set overrides."""
+    layers = list(extra_layers or [])
+    if config_file:
+        layers.append(read_yaml(config_file))
+    layers.extend(parse_override(o) for o in overrides or [])
+    return build(layers)
+
+
+def config_from_args(args: Any, extra_layers: list[dict[str, Any]] | None = None) -> Config:
+    return load_config(getattr(args, "config", None), getattr(args, "overrides", None), extra_layers)
+
+
+def to_dict(config: Config) -> dict[str, Any]:
+    return msgspec.to_builtins(config)
+
+
+def dump_yaml(config: Config) -> str:
+    return yaml.safe_dump(to_dict(config), sort_keys=False)

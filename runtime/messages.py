@@ -1,0 +1,251 @@
+"""The message schema: one typed Struct per key, JSON on the wire (images: raw pixels).
+
+Every message carries `stamp_ns` (source time, ns since the Unix epoch on the robot, or since the
+start of a simulated run) and `seq` (per publisher, from 0). Units are SI and in the field names;
+the wire speaks metres, the pure core tile units. Decoding validates types, ranges and finiteness,
+so a node's handler only ever sees a well-formed message.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Annotated, Any, ClassVar, Literal
+
+import msgspec
+import numpy as np
+
+Interval = tuple[float, float]  # [lo, hi]
+Box = tuple[Interval, Interval, Interval]  # ([x_m], [y_m], [heading_rad])
+NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+MAX_LIST = 4096
+
+
+class Message(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    stamp_ns: NonNegInt
+    seq: NonNegInt = 0
+
+    def __post_init__(self) -> None:
+        _check_finite(self, type(self).__name__)
+
+
+def _check_finite(value: Any, where: str) -> None:
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"{where}: {value} is not a finite number")
+    elif isinstance(value, tuple | list):
+        if len(value) > MAX_LIST:
+            raise ValueError(f"{where}: {len(value)} items, at most {MAX_LIST}")
+        for i, item in enumerate(value):
+            _check_finite(item, f"{where}[{i}]")
+    elif isinstance(value, dict):
+        for k, item in value.items():
+            _check_finite(item, f"{where}.{k}")
+    elif isinstance(value, msgspec.Struct):
+        for name in value.__struct_fields__:
+            _check_finite(getattr(value, name), f"{where}.{name}")
+
+
+def _check_interval(iv: Interval, where: str) -> None:
+    if not iv[0] <= iv[1]:
+        raise ValueError(f"{where}: interval [{iv[0]}, {iv[1]}] has lo > hi")
+
+
+class Compass(Message, kw_only=True):
+    """sensors/compass: absolute heading; the localizer treats it as heading_rad ± accuracy_rad."""
+
+    heading_rad: float
+    rate_rad_s: float = 0.0
+    accuracy_rad: Annotated[float, msgspec.Meta(gt=0, le=math.pi)]
+
+
+class Odometry(Message, kw_only=True):
+    """sensors/odometry: wheel speeds (mean of each side) and the unicycle inputs u1, u2."""
+
+    v_left_m_s: float
+    v_right_m_s: float
+    speed_m_s: float
+    turn_rate_rad_s: float
+    # Guaranteed bound on |speed error|, when the driver knows one (0: use the localizer's model).
+    speed_bound_m_s: Annotated[float, msgspec.Meta(ge=0)] = 0.0
+
+
+class WheelCommand(Message, kw_only=True):
+    """cmd/wheels: wanted wheel speeds per side."""
+
+    left_m_s: float
+    right_m_s: float
+
+
+class Estop(Message, kw_only=True):
+    """cmd/estop: `stop=True` stops every motor and the controller; `stop=False` resumes."""
+
+    stop: bool = True
+    reason: Annotated[str, msgspec.Meta(max_length=200)] = ""
+
+
+class Observation(Message, kw_only=True):
+    """state/observation: tile parameters y (canonical, tile units/rad) from one camera frame."""
+
+    image_stamp_ns: NonNegInt
+    y: tuple[float, float, float]
+    bound: tuple[float, float, float]
+    quality: dict[str, float] = {}
+
+
+class Hypothesis(msgspec.Struct, forbid_unknown_fields=True):
+    box: Box
+    support: NonNegInt = 0
+
+
+class Estimate(Message, kw_only=True):
+    """state/estimate: the guaranteed set (union of boxes) and a point estimate, in metres/rad."""
+
+    status: Literal["tracking", "ambiguous", "lost"]
+    hypotheses: list[Hypothesis]
+    hull: Box
+    x_m: float
+    y_m: float
+    heading_rad: float
+    image_stamp_ns: NonNegInt = 0
+    counters: dict[str, int] = {}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for i, h in enumerate(self.hypotheses):
+            for d, iv in enumerate(h.box):
+                _check_interval(iv, f"Estimate.hypotheses[{i}].box[{d}]")
+        for d, iv in enumerate(self.hull):
+            _check_interval(iv, f"Estimate.hull[{d}]")
+
+
+class Setpoint(Message, kw_only=True):
+    """state/setpoint: where the controller wants the robot now, and the path's velocity."""
+
+    x_m: float
+    y_m: float
+    heading_rad: float
+    speed_m_s: float
+    t_s: float
+
+
+class Truth(Message, kw_only=True):
+    """sim/truth: the simulated robot's true pose (evaluation only: no node may subscribe)."""
+
+    x_m: float
+    y_m: float
+    heading_rad: float
+    v_left_m_s: float = 0.0
+    v_right_m_s: float = 0.0
+
+
+class Health(Message, kw_only=True):
+    """health/<node>: published by every node at 1 Hz."""
+
+    node: str
+    alive: bool = True
+    uptime_s: float = 0.0
+    rates_hz: dict[str, float] = {}
+    received: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    dropped: dict[str, int] = {}
+    published: dict[str, int] = {}
+    status: str = "ok"
+    detail: dict[str, float | int | str] = {}
+
+
+class ImageHeader(Message, kw_only=True):
+    width: Annotated[int, msgspec.Meta(ge=1, le=8192)]
+    height: Annotated[int, msgspec.Meta(ge=1, le=8192)]
+    encoding: Literal["mono8"] = "mono8"
+    exposure: float = 0.0
+
+
+class Image:
+    """camera/image: an ImageHeader plus `height × width` uint8 pixels (mono8)."""
+
+    __slots__ = ("header", "pixels")
+    HEADER: ClassVar[type[ImageHeader]] = ImageHeader
+
+    def __init__(self, header: ImageHeader, pixels: np.ndarray) -> None:
+        self.header = header
+        self.pixels = pixels
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.header.stamp_ns
+
+    @property
+    def seq(self) -> int:
+        return self.header.seq
+
+    def __repr__(self) -> str:
+        h = self.header
+        return f"Image({h.width}x{h.height} {h.encoding} stamp_ns={h.stamp_ns} seq={h.seq})"
+
+
+# ---------------------------------------------------------------------------------------------
+# Codec. Small messages: JSON (encoding application/json). Images: a little-endian u32 length,
+# the JSON header, then the raw pixels (encoding application/x-tileloc-image).
+
+JSON = "application/json"
+IMAGE = "application/x-tileloc-image"
+MAX_PAYLOAD = 64 * 1024 * 1024
+_LEN = struct.Struct("<I")
+
+
+class DecodeError(ValueError):
+    """A payload that does not decode to the key's message type; the text says why."""
+
+
+_encoder = msgspec.json.Encoder()
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def encode(msg: Message | Image) -> tuple[bytes, str]:
+    """(payload, encoding) for a message."""
+    if isinstance(msg, Image):
+        header = _encoder.encode(msg.header)
+        pixels = np.ascontiguousarray(msg.pixels, dtype=np.uint8)
+        return _LEN.pack(len(header)) + header + pixels.tobytes(), IMAGE
+    return _encoder.encode(msg), JSON
+
+
+def decode(payload: bytes | bytearray | memoryview, msg_type: type) -> Any:
+    """Decode and validate; raises DecodeError naming the problem."""
+    if len(payload) > MAX_PAYLOAD:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    if msg_type is Image:
+        return _decode_image(payload)
+    dec = _decoders.get(msg_type)
+    if dec is None:
+        dec = _decoders[msg_type] = msgspec.json.Decoder(msg_type)
+    try:
+        return dec.decode(payload)
+    except (msgspec.ValidationError, msgspec.DecodeError, ValueError, TypeError) as exc:
+        raise DecodeError(f"{msg_type.__name__}: {exc}") from None
+
+
+def _decode_image(payload: bytes | bytearray | memoryview) -> Image:
+    view = memoryview(payload)
+    if len(view) < _LEN.size:
+        raise DecodeError(f"image payload of {len(view)} bytes has no header")
+    (n,) = _LEN.unpack_from(view)
+    if n > 4096 or _LEN.size + n > len(view):
+        raise DecodeError(f"image header length {n} does not fit a payload of {len(view)} bytes")
+    header = decode(view[_LEN.size : _LEN.size + n], ImageHeader)
+    pixels = view[_LEN.size + n :]
+    expected = header.width * header.height
+    if len(pixels) != expected:
+        raise DecodeError(
+            f"image {header.width}x{header.height} mono8 needs {expected} bytes, got {len(pixels)}"
+        )
+    array = np.frombuffer(pixels, dtype=np.uint8).reshape(header.height, header.width)
+    return Image(header, array)
+
+
+def to_json_dict(msg: Message | Image) -> dict[str, Any]:
+    """A printable form (images: the header only)."""
+    if isinstance(msg, Image):
+        return {"image": msgspec.to_builtins(msg.header)}
+    return msgspec.to_builtins(msg)

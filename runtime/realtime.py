@@ -1,0 +1,203 @@
+"""Run one node in real time on a Zenoh session (the robot, `tileloc run`, `tileloc up`).
+
+Zenoh callbacks run on Zenoh's threads. They only drop the payload into a `Mailbox` (a bounded,
+lock-protected slot per input) and wake the asyncio loop; decoding and handling happen on the
+loop, so memory stays bounded whatever the input rate and the newest sensor value is always next.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections import deque
+from typing import Any
+
+from tileloc.runtime.config import Config
+from tileloc.runtime.keys import key
+from tileloc.runtime.node import Input, Node, NodeHost
+from tileloc.runtime.zenoh_session import ZenohBus, open_session
+
+log = logging.getLogger("tileloc.run")
+
+
+class Mailbox:
+    """Per-input latest-value slots and bounded FIFOs, filled from any thread."""
+
+    def __init__(self, specs: dict[str, Input], on_drop: Any) -> None:
+        self._specs = specs
+        self._on_drop = on_drop
+        self._lock = threading.Lock()
+        self._latest: dict[str, bytes] = {}
+        self._queues: dict[str, deque[bytes]] = {p: deque() for p, s in specs.items() if not s.latest}
+        self._order: deque[str] = deque()
+        self._drops: dict[str, int] = {}
+
+    def put(self, path: str, payload: bytes) -> None:
+        spec = self._specs[path]
+        with self._lock:
+            if spec.latest:
+                if path in self._latest:
+                    self._drops[path] = self._drops.get(path, 0) + 1
+                else:
+                    self._order.append(path)
+                self._latest[path] = payload
+            else:
+                q = self._queues[path]
+                if len(q) >= spec.depth:
+                    q.popleft()
+                    self._drops[path] = self._drops.get(path, 0) + 1
+                else:
+                    self._order.append(path)
+                q.append(payload)
+
+    def pop(self) -> tuple[str, bytes] | None:
+        with self._lock:
+            drops, self._drops = self._drops, {}
+            if not self._order:
+                item = None
+            else:
+                path = self._order.popleft()
+                payload = self._latest.pop(path) if self._specs[path].latest else self._queues[path].popleft()
+                item = (path, payload)
+        for path, n in drops.items():
+            self._on_drop(path, n)
+        return item
+
+
+def sd_notify(state: str) -> bool:
+    """Tell systemd (Type=notify, WatchdogSec) about readiness and liveness; no-op elsewhere."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
+            sock.connect(addr)
+            sock.sendall(state.encode())
+        return True
+    except OSError as exc:
+        log.debug("sd_notify(%s) failed: %s", state, exc)
+        return False
+
+
+async def run_node(
+    node_cls: type[Node],
+    config: Config,
+    bus: ZenohBus,
+    stop: asyncio.Event,
+    name: str | None = None,
+) -> NodeHost:
+    """Run `node_cls` on `bus` until `stop` is set; returns the host (for its counters)."""
+    loop = asyncio.get_running_loop()
+    rid = config.robot.id
+    host = NodeHost(node_cls, config, time.time_ns, lambda path, msg: bus.publish(key(rid, path), msg), name)
+    wake = asyncio.Event()
+    signalled = threading.Event()
+
+    def on_drop(path: str, n: int) -> None:
+        host.note_dropped(path, n)
+
+    mailbox = Mailbox(host.specs, on_drop)
+
+    def on_payload(path: str, payload: bytes) -> None:  # Zenoh thread
+        mailbox.put(path, payload)
+        if not signalled.is_set():
+            signalled.set()
+            loop.call_soon_threadsafe(wake.set)
+
+    for path in host.specs:
+        bus.subscribe(key(rid, path), lambda _k, payload, path=path: on_payload(path, payload))
+
+    host.start()
+    tasks: list[asyncio.Task[Any]] = []
+
+    async def dispatch() -> None:
+        while True:
+            await wake.wait()
+            wake.clear()
+            signalled.clear()
+            handled = 0
+            while (item := mailbox.pop()) is not None:
+                host.deliver(*item)
+                handled += 1
+                if handled % 64 == 0:
+                    await asyncio.sleep(0)  # let ticks and health run under a flood
+
+    async def ticker(period_s: float) -> None:
+        next_t = loop.time()
+        while True:
+            next_t += period_s
+            delay = next_t - loop.time()
+            if delay < -period_s:  # fell behind (suspend, overload): skip, do not burst
+                next_t = loop.time()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+            host.tick()
+
+    async def health() -> None:
+        while True:
+            host.publish_health()
+            sd_notify("WATCHDOG=1")
+            await asyncio.sleep(1.0)
+
+    tasks.append(asyncio.create_task(dispatch()))
+    tasks.append(asyncio.create_task(health()))
+    if node_cls.tick_hz:
+        tasks.append(asyncio.create_task(ticker(1.0 / node_cls.tick_hz)))
+    background = getattr(host.node, "background", None)
+    if background is not None and inspect.iscoroutinefunction(background):
+        tasks.append(asyncio.create_task(background()))
+    sd_notify("READY=1")
+    log.info("node %s running on robot %s", host.name, rid)
+    try:
+        done_wait = asyncio.create_task(stop.wait())
+        done, _ = await asyncio.wait([done_wait, *tasks], return_when=asyncio.FIRST_COMPLETED)
+        for t in done:
+            if t is not done_wait and t.exception() is not None:
+                log.error("node %s: task failed: %r", host.name, t.exception())
+        done_wait.cancel()
+    finally:
+        sd_notify("STOPPING=1")
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        host.stop()
+        final = host.health()
+        final.alive = False
+        try:
+            bus.publish(key(rid, f"health/{host.name}"), final)
+        except Exception:  # the session may already be gone
+            pass
+    return host
+
+
+def run_node_process(node_cls: type[Node], config: Config, name: str | None = None) -> int:
+    """`tileloc run NODE`: one node, one process, until SIGINT/SIGTERM."""
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        session = await asyncio.to_thread(
+            open_session,
+            config.zenoh,
+            None,
+            30.0,
+            lambda why: log.info("waiting for the Zenoh router: %s", why),
+        )
+        bus = ZenohBus(session)
+        try:
+            await run_node(node_cls, config, bus, stop, name)
+        finally:
+            bus.close()
+
+    asyncio.run(main())
+    return 0
