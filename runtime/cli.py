@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, cmd in _load_commands().items():
         if isinstance(cmd, Exception):
             p = sub.add_parser(name, help=f"(unavailable: {cmd})")
+            p.add_argument("ignored", nargs=argparse.REMAINDER)
             p.set_defaults(_broken=cmd)
             continue
         p = sub.add_parser(name, help=cmd.help, description=cmd.description or cmd.help)
@@ -96,4 +97,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m tileloc.runtime.cli` (how the supervisor starts nodes): run the imported module,
+    # not this __main__ copy, so classes like Command have one identity.
+    from tileloc.runtime.cli import main as _main
+
+    sys.exit(_main())

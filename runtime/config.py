@@ -100,19 +100,33 @@ class LocalizerConfig(Section):
 
 
 class ControllerConfig(Section):
+    """The PD path follower (tileloc/control.py). Defaults: a figure of eight over a 2.4 × 1.6 m
+    patch of lab floor, at most ~0.1 m/s along the path (one lap per 2π/ω ≈ 126 s)."""
+
     rate_hz: Pos = 20.0
     # Lissajous setpoint x = cx + ax cos(ωt + φ), y = cy + ay sin(2(ωt + φ)), metres and rad/s.
     centre_m: tuple[float, float] = (1.5, 1.0)
     amplitude_m: tuple[float, float] = (1.2, 0.8)
     omega_rad_s: Pos = 0.05
     phase_rad: float = math.pi / 2
+    # Turn rate = kp·e + kd·ė + path turn rate, e the heading error to the desired velocity
+    # (path velocity + k_dist × offset to the setpoint). kp [1/s] sets the heading loop's speed
+    # (≈ kp/(1+kd) ≈ 1.5/s, about twice as fast as the position loop, so it settles without
+    # weaving); kd [s] damps it without amplifying estimate noise much at 20 Hz.
     kp: NonNeg = 2.0
     kd: NonNeg = 0.3
+    # Position loop [1/s]: the tracking error decays as exp(−k_dist·t) once the heading holds.
     k_dist: NonNeg = 0.8
     max_speed_m_s: Pos = 0.5
+    max_turn_rate_rad_s: Pos = 1.5
+    # Per wheel, so a stop-to-full-speed takes max_speed/max_accel = 0.5 s.
     max_accel_m_s2: Pos = 1.0
+    # Stop when the newest estimate was received (or stamped) longer ago than this.
     stale_estimate_s: Pos = 0.2
+    # Slow down (speed × wide_estimate_m / width, at least wide_speed_min) when the localizer's
+    # hull is wider than this in x or y: slower motion gives it more frames per tile to contract.
     wide_estimate_m: Pos = 0.05
+    wide_speed_min: Prob = 0.3
 
 
 class CanConfig(Section):
@@ -141,7 +155,21 @@ class SimConfig(Section):
     duration_s: Pos = 60.0
     seed: int = 0
     scenario: str = "default"
-    physics_hz: Pos = 200.0
+    # The sim node's tick: world integration step, and the grid sensor/camera stamps fall on.
+    physics_hz: Pos = 300.0
+    # Sensors through the real CAN driver and the Saturn emulator ("can"), or published by the
+    # sim node itself ("direct", for tests and until the CAN path is available).
+    sensors: Literal["can", "direct"] = "can"
+    # Who drives: the controller node, the scripted open-loop Lissajous, or controller if installed.
+    drive: Literal["auto", "controller", "scripted"] = "auto"
+    truth_hz: Pos = 100.0
+    # Saturn drive train: first-order motor lag, wheel acceleration limit, and ground slip
+    # (ground speed = wheel speed × (1 − s), s wandering in [0, odometry.slip] with this time scale).
+    motor_tau_s: NonNeg = 0.08
+    max_wheel_accel_m_s2: Pos = 2.0
+    slip_tau_s: Pos = 2.0
+    # Lateral skid: a random walk on the heading rate the wheels do not see (rad/s, std).
+    yaw_disturbance_rad_s: NonNeg = 0.002
 
 
 class Config(Section):

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+
 from tileloc.runtime.config import ConfigError, ZenohConfig
 from tileloc.runtime.messages import IMAGE, JSON, encode
 

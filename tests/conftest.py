@@ -1,0 +1,42 @@
+"""Shared fixtures: free loopback ports and per-test robot ids, so parallel runs never collide."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_overrides() -> list[str]:
+    """--set overrides for a private router endpoint and robot id on loopback."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    rid = "t" + uuid.uuid4().hex[:8]
+    return [f"zenoh.router_listen=[{endpoint}]", f"zenoh.connect=[{endpoint}]", f"robot.id={rid}"]
+
+
+@pytest.fixture
+def child_env() -> dict[str, str]:
+    """Environment for child processes that can import the test helper nodes."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in [str(TESTS / "runtime"), env.get("PYTHONPATH")] if p)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@pytest.fixture
+def tileloc_cmd() -> list[str]:
+    return [sys.executable, "-m", "tileloc.runtime.cli"]
