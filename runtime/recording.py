@@ -36,6 +36,7 @@ import msgspec
 import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
+
 from tileloc.runtime import messages as m
 from tileloc.runtime.keys import PREFIX, message_type
 

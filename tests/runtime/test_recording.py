@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+
 from tileloc.runtime import messages as m
 from tileloc.runtime.recording import McapWriter, Record, key_path, read_mcap
 
