@@ -151,6 +151,20 @@ class ZenohConfig(Section):
     config_file: str = ""
 
 
+class SimCameraConfig(Section):
+    """What the sim camera adds to camera.noise_std/blur_px: light, shadow, motion, exposure."""
+
+    exposure: Pos = 1.0
+    # Motion blur length = ground speed × exposure time (0: none).
+    exposure_time_s: NonNeg = 0.002
+    gradient: NonNeg = 0.0
+    vignetting: Prob = 0.0
+    # The robot's own shadow over this fraction of the frame (0: none), at this brightness.
+    shadow_fraction: Prob = 0.0
+    shadow_level: Prob = 0.5
+    jpeg_quality: Annotated[int, msgspec.Meta(ge=1, le=100)] | None = None
+
+
 class SimConfig(Section):
     duration_s: Pos = 60.0
     seed: int = 0
@@ -170,6 +184,7 @@ class SimConfig(Section):
     slip_tau_s: Pos = 2.0
     # Lateral skid: a random walk on the heading rate the wheels do not see (rad/s, std).
     yaw_disturbance_rad_s: NonNeg = 0.002
+    camera: SimCameraConfig = msgspec.field(default_factory=SimCameraConfig)
 
 
 class Config(Section):
