@@ -83,8 +83,17 @@ def _router(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    from tileloc.runtime.realtime import sd_notify
+
+    # systemd (Type=notify, WatchdogSec): ready once listening; alive while this loop turns.
+    sd_notify("READY=1")
+    last_ping = 0.0
     while not stop:
+        if time.monotonic() - last_ping >= 1.0:
+            sd_notify("WATCHDOG=1")
+            last_ping = time.monotonic()
         time.sleep(0.2)
+    sd_notify("STOPPING=1")
     session.close()
     return 0
 
