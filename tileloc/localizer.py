@@ -1,0 +1,738 @@
+"""Guaranteed localization on a floor of identical square tiles (issue 3).
+
+The state is a set of boxes in (x1, x2, x3): position in tile units (metres / L) and heading in
+radians, read modulo 2π (tile-math.md). Inputs are time-stamped (integer ns) and each one first
+carries the state from its current time to the input's stamp, then applies its measurement, so no
+increment is ever applied twice or lost.
+
+Public API (what the localizer node calls)
+------------------------------------------
+``LocalizerParams(...)``                          bounds and policies, all with defaults (below).
+``Localizer(params, prior, stamp_ns=None)``       prior: list of boxes ((x1lo, x1hi), (x2lo, x2hi),
+                                                  (x3lo, x3hi)); stamp_ns: when the prior holds
+                                                  (None: at the first input's stamp).
+``Localizer.known_tile(params, tile, stamp_ns)``  "known tile only": box [i, i+1]×[j, j+1], any heading.
+``Localizer.around(params, pose, half_widths)``   a box around a known pose.
+``on_odometry(stamp_ns, speed_m_s, turn_rate_rad_s, speed_bound_m_s=None, turn_rate_bound_rad_s=None)``
+``on_compass(stamp_ns, heading_rad, bound_rad=None)``
+``on_observation(stamp_ns, y, bound)``            y = canonical tile parameters (y1, y2, y3) from
+                                                  vision, bound = their half-widths (b1, b2, b3).
+``predict_to(stamp_ns)``                          advance without a measurement (e.g. after a resume).
+``estimate() -> Estimate``                        hypotheses with support, hull, point, status, counters.
+``to_dict()`` / ``Localizer.from_dict(d)``        the full state as plain JSON-able data.
+
+Every ``on_*`` returns an ``InputStatus`` and never raises on bad data: NaN/inf inputs are rejected
+("invalid"), stamps too old are rejected ("stale"), both counted.
+
+Time and inputs
+---------------
+Odometry samples bound the inputs over a span: with samples u(t_a), u(t_b) known to ±b and a stated
+acceleration bound a, u(t) ∈ hull(u_a ± b, u_b ± b) ± a·(t_b − t_a)/2 on [t_a, t_b]; past the last
+sample, u(t) ∈ u_a ± b ± a·(t − t_a). Both are intersected with the a-priori bounds (max speed, max
+turn rate), and spans longer than ``max_prediction_gap_s`` use the a-priori bounds alone. The
+unicycle step encloses the discretisation error by construction (see ``contractors.predict_box``);
+spans are split into sub-steps of at most ``max_substep_s`` to keep that enclosure tight.
+
+A compass fix or an observation stamped *before* the state's time (camera latency) but within
+``max_latency_s`` is applied as a delayed measurement: it is carried forward to the state's time with
+the inputs recorded over the gap (x(now) ∈ x(then) + displacement enclosure), so late images are not
+thrown away. Older ones are rejected as stale. Odometry older than the state but newer than the last
+odometry sample only refreshes the input model (its span was already integrated with extrapolated
+bounds); odometry older than the last sample is stale.
+
+Robustness (q-relaxed intersection over the last N observations)
+----------------------------------------------------------------
+Each box carries a bit mask of the observations, among the last N, that it *skipped*. On an
+observation every box yields (a) its contraction pieces, mask shifted, and (b) itself uncontracted
+with the new observation marked skipped, kept only while it skipped at most q of the last N. So the
+set is the union over all ways of discarding at most q of the last N observations: a single wrong
+observation never empties it and never removes the truth (invariant: some box contains the truth
+and skipped only true outliers). Bits older than N fall off, so a hypothesis may skip again later.
+Support of a box = (observations in the window) − (skipped ones). To keep the count small, a box is
+dropped when it lies in a box at least as trusted on every observation (mask subset), and it is
+absorbed into such a box when the hull grows that box by at most ``absorb_fraction`` of its width;
+equally trusted overlapping boxes are merged; above ``max_boxes`` the closest boxes are merged.
+
+When no box survives (more than q inconsistent observations in the window), the localizer says
+"lost" explicitly: it keeps the predicted set, forgets the masks, grows the set by
+``lost_growth_m_s`` in addition to the input bounds, and re-locks on the first observation
+consistent with it ("relocks" counter). It never returns an unbounded set; the status says when the
+set is not a tracking estimate.
+
+Status: "lost" as above; "tracking" when the hull of all boxes is within ``tracking_max_width_tiles``
+in position and π/4 in heading (one lattice cell, one rotation branch); otherwise "ambiguous".
+
+What a floor of identical tiles can and cannot tell
+---------------------------------------------------
+- A view fixes the pose only modulo the grid's symmetries: the tile index (integer shift k) is
+  never observable and comes from the prior plus odometry (which must keep the error between two
+  observations below half a tile to track tile crossings).
+- Without a compass, the four poses related by a quarter turn about the tile centre are
+  indistinguishable forever ("ambiguous" with four hypotheses); with a compass narrower than π/4 the
+  branch is unique and "known tile only" becomes "tracking" after one observation.
+- On a grout line, the sides of the line are the same view: the prior tile decides, or two
+  hypotheses remain until odometry separates them.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections import deque
+from dataclasses import asdict, dataclass, field, fields
+from enum import StrEnum
+from typing import Any
+
+from tileloc.contractors import (
+    Box6,
+    align_heading,
+    backward_displacement,
+    box_centre,
+    box_hull,
+    box_subset,
+    contract_heading,
+    contract_observation,
+    predict_box,
+)
+from tileloc.intervals import PI_HI, QUARTER_PI_LO, TWO_PI_LO, div_pos, mul, normalize_heading
+
+_INF = math.inf
+_nextafter = math.nextafter
+
+Interval = tuple[float, float]
+Box = tuple[Interval, Interval, Interval]
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class LocalizerParams:
+    """Bounds and policies. Every bound is a guarantee the sensors must honour (not a σ)."""
+
+    tile_size_m: float = 0.30
+    #: Cap on the number of boxes kept (beyond it the closest boxes are merged).
+    max_boxes: int = 64
+    #: Cap on pieces produced by one contraction of one box (boxes spanning many tiles).
+    max_pieces: int = 64
+    #: q-relaxed intersection: at most q of the last N observations may be wrong.
+    window_n: int = 6
+    max_outliers_q: int = 1
+    #: Odometry: default per-sample error bounds, and the physical limits between samples.
+    speed_bound_m_s: float = 0.05
+    turn_rate_bound_rad_s: float = 0.05
+    max_speed_m_s: float = 2.0
+    max_turn_rate_rad_s: float = 4.0
+    max_accel_m_s2: float = 3.0
+    max_angular_accel_rad_s2: float = 20.0
+    #: Unmodelled lateral motion (wheel slip), added to the position bound per second.
+    slip_m_s: float = 0.0
+    compass_bound_rad: float = 0.05
+    #: Consecutive compass fixes inconsistent with every box before the heading is reset to the compass.
+    compass_reset_after: int = 3
+    #: Discretisation policy: enclosure over the span (guaranteed), split into sub-steps of at most this.
+    max_substep_s: float = 0.05
+    #: Spans longer than this (e.g. resuming after a crash) use the a-priori input bounds only.
+    max_prediction_gap_s: float = 0.5
+    #: Measurements up to this much older than the state are applied as delayed measurements.
+    max_latency_s: float = 0.5
+    absorb_fraction: float = 0.25
+    #: While lost, the set grows by this much more than the input bounds allow (to find the truth).
+    lost_growth_m_s: float = 0.05
+    tracking_max_width_tiles: float = 0.5
+
+    def check(self) -> None:
+        """Raise ValueError on a configuration that would make the bounds meaningless."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"LocalizerParams.{f.name} must be a finite number ≥ 0, got {v!r}")
+        if self.tile_size_m <= 0 or self.max_substep_s <= 0:
+            raise ValueError("tile_size_m and max_substep_s must be > 0")
+        if self.window_n < 1 or self.max_outliers_q >= self.window_n or self.max_boxes < 1:
+            raise ValueError("need window_n ≥ 1, 0 ≤ max_outliers_q < window_n, max_boxes ≥ 1")
+        if self.max_pieces < 4:
+            raise ValueError("max_pieces must be ≥ 4 (one per rotation branch)")
+
+
+class InputStatus(StrEnum):
+    APPLIED = "applied"
+    #: Applied as a delayed measurement (stamp older than the state, within max_latency_s).
+    DELAYED = "delayed"
+    #: Measurement inconsistent with every box: skipped through the q-relaxation (or compass rejected).
+    OUTLIER = "outlier"
+    #: The set became empty: the localizer is now "lost" (and keeps predicting).
+    LOST = "lost"
+    STALE = "stale"
+    INVALID = "invalid"
+
+
+@dataclass
+class Counters:
+    predictions: int = 0
+    contractions: int = 0
+    compass_updates: int = 0
+    delayed: int = 0
+    rejected_stale: int = 0
+    rejected_invalid: int = 0
+    outlier_observations: int = 0
+    compass_outliers: int = 0
+    lost_events: int = 0
+    relocks: int = 0
+    gaps: int = 0
+    capped_merges: int = 0
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    box: Box
+    #: Observations of the window this box is consistent with.
+    support: int
+    #: Observations of the window this box skipped (treated as outliers).
+    skipped: int
+
+
+@dataclass(frozen=True)
+class Estimate:
+    stamp_ns: int | None
+    status: str  # "tracking" | "ambiguous" | "lost"
+    hypotheses: list[Hypothesis]  # most supported first
+    hull: Box
+    point: tuple[float, float, float]  # centre of the most supported box (tile units, rad)
+    counters: Counters = field(default_factory=Counters)
+
+
+def _to_box6(b: Box) -> Box6:
+    (a_lo, a_hi), (b_lo, b_hi), (h_lo, h_hi) = b
+    vals = (a_lo, a_hi, b_lo, b_hi, h_lo, h_hi)
+    if not all(isinstance(v, int | float) and math.isfinite(v) for v in vals):
+        raise ValueError(f"prior box must be finite numbers: {b!r}")
+    if a_lo > a_hi or b_lo > b_hi or h_lo > h_hi:
+        raise ValueError(f"prior box has lo > hi: {b!r}")
+    h_lo, h_hi = normalize_heading(float(h_lo), float(h_hi))
+    return (float(a_lo), float(a_hi), float(b_lo), float(b_hi), h_lo, h_hi)
+
+
+def _to_box(b: Box6) -> Box:
+    return ((b[0], b[1]), (b[2], b[3]), (b[4], b[5]))
+
+
+def _stamp(v: Any) -> int | None:
+    """An integer ns stamp (accepting numpy integers), or None if v is not an integer."""
+    if isinstance(v, bool):
+        return None
+    try:
+        return operator.index(v)
+    except TypeError:
+        return None
+
+
+def _finite(*vals: Any) -> bool:
+    try:
+        return all(math.isfinite(v) for v in vals)
+    except TypeError:
+        return False
+
+
+def _dt_s(dt_ns: int) -> Interval:
+    v = dt_ns / 1e9
+    return _nextafter(v, -_INF) if dt_ns > 0 else 0.0, _nextafter(v, _INF) if dt_ns > 0 else 0.0
+
+
+class Localizer:
+    """The interval localizer (see the module docstring for the API and the guarantees)."""
+
+    def __init__(self, params: LocalizerParams, prior: list[Box], stamp_ns: int | None = None) -> None:
+        params.check()
+        if not prior:
+            raise ValueError("the prior needs at least one box")
+        self.params = params
+        self._boxes: list[Box6] = [_to_box6(b) for b in prior]
+        self._masks: list[int] = [0] * len(self._boxes)
+        self._t_ns: int | None = None if stamp_ns is None else int(stamp_ns)
+        # Last odometry sample: (stamp_ns, speed, speed_bound, turn_rate, turn_rate_bound).
+        self._odo: tuple[int, float, float, float, float] | None = None
+        # Integrated spans (t0_ns, t1_ns, u1_lo, u1_hi, u2_lo, u2_hi), for delayed measurements.
+        self._spans: deque[tuple[int, int, float, float, float, float]] = deque()
+        self._n_obs = 0
+        self._lost = False
+        self._compass_misses = 0
+        self.counters = Counters()
+        self._window_mask = (1 << params.window_n) - 1
+
+    # -- construction helpers -----------------------------------------------------------------
+
+    @classmethod
+    def known_tile(
+        cls, params: LocalizerParams, tile: tuple[int, int], stamp_ns: int | None = None
+    ) -> Localizer:
+        """Prior "known tile only": the robot is on tile [i, i+1]×[j, j+1] with any heading."""
+        i, j = int(tile[0]), int(tile[1])
+        return cls(params, [((i, i + 1), (j, j + 1), (-PI_HI, PI_HI))], stamp_ns)
+
+    @classmethod
+    def around(
+        cls,
+        params: LocalizerParams,
+        pose: tuple[float, float, float],
+        half_widths: tuple[float, float, float],
+        stamp_ns: int | None = None,
+    ) -> Localizer:
+        """Prior box centred on a known pose (tile units, rad) with the given half-widths."""
+        (x1, x2, x3), (r1, r2, r3) = pose, half_widths
+        return cls(params, [((x1 - r1, x1 + r1), (x2 - r2, x2 + r2), (x3 - r3, x3 + r3))], stamp_ns)
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    @property
+    def stamp_ns(self) -> int | None:
+        return self._t_ns
+
+    def on_odometry(
+        self,
+        stamp_ns: int,
+        speed_m_s: float,
+        turn_rate_rad_s: float,
+        speed_bound_m_s: float | None = None,
+        turn_rate_bound_rad_s: float | None = None,
+    ) -> InputStatus:
+        """An odometry sample (speed u1, turn rate u2) with its error bounds; integrates up to it."""
+        p = self.params
+        b1 = p.speed_bound_m_s if speed_bound_m_s is None else speed_bound_m_s
+        b2 = p.turn_rate_bound_rad_s if turn_rate_bound_rad_s is None else turn_rate_bound_rad_s
+        stamp_ns = _stamp(stamp_ns)  # type: ignore[assignment]
+        if stamp_ns is None or not _finite(speed_m_s, turn_rate_rad_s, b1, b2) or b1 < 0 or b2 < 0:
+            self.counters.rejected_invalid += 1
+            return InputStatus.INVALID
+        sample = (stamp_ns, float(speed_m_s), float(b1), float(turn_rate_rad_s), float(b2))
+        if self._odo is not None and stamp_ns < self._odo[0]:
+            self.counters.rejected_stale += 1
+            return InputStatus.STALE
+        if self._t_ns is None:
+            self._t_ns = stamp_ns
+        if stamp_ns >= self._t_ns:
+            u1, u2 = self._bracket(sample)
+            self._predict(stamp_ns, u1, u2)
+            self._odo = sample
+            return InputStatus.APPLIED
+        # Older than the state but newer than the last sample: only refresh the input model.
+        self._odo = sample
+        return InputStatus.DELAYED
+
+    def on_compass(self, stamp_ns: int, heading_rad: float, bound_rad: float | None = None) -> InputStatus:
+        """An absolute heading measurement heading_rad ± bound_rad (mod 2π)."""
+        b = self.params.compass_bound_rad if bound_rad is None else bound_rad
+        stamp_ns = _stamp(stamp_ns)  # type: ignore[assignment]
+        if stamp_ns is None or not _finite(heading_rad, b) or b < 0:
+            self.counters.rejected_invalid += 1
+            return InputStatus.INVALID
+        status = self._advance(stamp_ns)
+        if status is InputStatus.STALE:
+            return status
+        a_lo = _nextafter(heading_rad - b, -_INF)
+        a_hi = _nextafter(heading_rad + b, _INF)
+        if status is InputStatus.DELAYED:
+            _, w = self._span_inputs(stamp_ns)
+            a_lo = _nextafter(a_lo + w[0], -_INF)
+            a_hi = _nextafter(a_hi + w[1], _INF)
+        if a_hi - a_lo >= TWO_PI_LO:
+            return status  # no information
+        boxes: list[Box6] = []
+        masks: list[int] = []
+        for box, mask in zip(self._boxes, self._masks, strict=True):
+            c = contract_heading(box, a_lo, a_hi)
+            if c is not None:
+                boxes.append(c)
+                masks.append(mask)
+        self.counters.compass_updates += 1
+        if not boxes:
+            self.counters.compass_outliers += 1
+            self._compass_misses += 1
+            if self._compass_misses < self.params.compass_reset_after:
+                return InputStatus.OUTLIER
+            # The compass has disagreed with every box several times running: trust it, reset the
+            # heading of every box to it, and say lost until an observation re-locks.
+            h = normalize_heading(a_lo, a_hi)
+            self._boxes = [(bx[0], bx[1], bx[2], bx[3], h[0], h[1]) for bx in self._boxes]
+            self._masks = [0] * len(self._boxes)
+            self._declare_lost()
+            self._compass_misses = 0
+            return InputStatus.LOST
+        self._compass_misses = 0
+        self._boxes, self._masks = boxes, masks
+        if len(boxes) > 1:
+            self._reduce()
+        return status
+
+    def on_observation(
+        self, stamp_ns: int, y: tuple[float, float, float], bound: tuple[float, float, float]
+    ) -> InputStatus:
+        """A view y (tile parameters) with half-widths bound: contract with "x ~ y", q-relaxed."""
+        try:
+            y1, y2, y3 = (float(v) for v in y)
+            b1, b2, b3 = (float(v) for v in bound)
+        except (TypeError, ValueError):
+            self.counters.rejected_invalid += 1
+            return InputStatus.INVALID
+        stamp_ns = _stamp(stamp_ns)  # type: ignore[assignment]
+        if stamp_ns is None or not _finite(y1, y2, y3, b1, b2, b3) or min(b1, b2, b3) < 0:
+            self.counters.rejected_invalid += 1
+            return InputStatus.INVALID
+        status = self._advance(stamp_ns)
+        if status is InputStatus.STALE:
+            return status
+        p = self.params
+        yb = (
+            _nextafter(y1 - b1, -_INF),
+            _nextafter(y1 + b1, _INF),
+            _nextafter(y2 - b2, -_INF),
+            _nextafter(y2 + b2, _INF),
+            _nextafter(y3 - b3, -_INF),
+            _nextafter(y3 + b3, _INF),
+        )
+        delayed = None
+        if status is InputStatus.DELAYED:
+            u1, w = self._span_inputs(stamp_ns)
+            t_s = _dt_s(self._t_ns - stamp_ns)  # type: ignore[operator]
+            s = div_pos(*mul(u1[0], u1[1], t_s[0], t_s[1]), p.tile_size_m)
+            slip = self._slip(t_s[1])
+            delayed = (s, w, slip)
+        window = self._window_mask
+        q = p.max_outliers_q
+        new_boxes: list[Box6] = []
+        new_masks: list[int] = []
+        n_pieces = 0
+        for box, mask in zip(self._boxes, self._masks, strict=True):
+            offset = None
+            if delayed is not None:
+                (s_lo, s_hi), (w_lo, w_hi), slip = delayed
+                d = backward_displacement(box, s_lo, s_hi, w_lo, w_hi, slip)
+                offset = (d[0], d[1], d[2], d[3], w_lo, w_hi)
+            pieces = contract_observation(box, *yb, max_pieces=p.max_pieces, offset=offset)
+            shifted = (mask << 1) & window
+            for piece in pieces:
+                new_boxes.append(piece)
+                new_masks.append(shifted)
+            n_pieces += len(pieces)
+            skipped = shifted | 1
+            if skipped.bit_count() <= q:
+                new_boxes.append(box)
+                new_masks.append(skipped)
+        self.counters.contractions += 1
+        self._n_obs = min(self._n_obs + 1, p.window_n)
+        if n_pieces == 0:
+            self.counters.outlier_observations += 1
+        if not new_boxes:
+            self._declare_lost()
+            return InputStatus.LOST
+        if self._lost and n_pieces > 0:
+            self._lost = False
+            self.counters.relocks += 1
+        self._boxes, self._masks = new_boxes, new_masks
+        if len(new_boxes) > 1:
+            self._reduce()
+        if n_pieces == 0:
+            return InputStatus.OUTLIER
+        return status
+
+    def predict_to(self, stamp_ns: int) -> InputStatus:
+        """Advance the state to stamp_ns with the extrapolated input bounds (no measurement)."""
+        stamp_ns = _stamp(stamp_ns)  # type: ignore[assignment]
+        if stamp_ns is None:
+            self.counters.rejected_invalid += 1
+            return InputStatus.INVALID
+        status = self._advance(stamp_ns)
+        return InputStatus.APPLIED if status is InputStatus.DELAYED else status
+
+    # -- output --------------------------------------------------------------------------------
+
+    def estimate(self) -> Estimate:
+        p = self.params
+        n_win = self._n_obs
+        order = sorted(
+            range(len(self._boxes)),
+            key=lambda i: (
+                self._masks[i].bit_count(),
+                (self._boxes[i][1] - self._boxes[i][0])
+                + (self._boxes[i][3] - self._boxes[i][2])
+                + (self._boxes[i][5] - self._boxes[i][4]),
+            ),
+        )
+        best = self._boxes[order[0]]
+        hyps = [
+            Hypothesis(
+                _to_box(self._boxes[i]),
+                support=n_win - self._masks[i].bit_count(),
+                skipped=self._masks[i].bit_count(),
+            )
+            for i in order
+        ]
+        hull = best
+        for i in order[1:]:
+            hull = box_hull(hull, align_heading(best, self._boxes[i]))
+        if self._lost:
+            status = "lost"
+        elif (
+            hull[1] - hull[0] <= p.tracking_max_width_tiles
+            and hull[3] - hull[2] <= p.tracking_max_width_tiles
+            and hull[5] - hull[4] <= QUARTER_PI_LO
+        ):
+            status = "tracking"
+        else:
+            status = "ambiguous"
+        return Estimate(
+            stamp_ns=self._t_ns,
+            status=status,
+            hypotheses=hyps,
+            hull=_to_box(hull),
+            point=box_centre(best),
+            counters=Counters(**asdict(self.counters)),
+        )
+
+    @property
+    def boxes(self) -> list[Box]:
+        return [_to_box(b) for b in self._boxes]
+
+    @property
+    def lost(self) -> bool:
+        return self._lost
+
+    # -- persistence ---------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """The full state as plain data (floats round-trip exactly through JSON)."""
+        return {
+            "version": STATE_VERSION,
+            "params": asdict(self.params),
+            "stamp_ns": self._t_ns,
+            "boxes": [list(b) for b in self._boxes],
+            "masks": list(self._masks),
+            "odometry": None if self._odo is None else list(self._odo),
+            "spans": [list(s) for s in self._spans],
+            "n_obs": self._n_obs,
+            "lost": self._lost,
+            "compass_misses": self._compass_misses,
+            "counters": asdict(self.counters),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Localizer:
+        """Restore a state saved by to_dict. The next input predicts over the elapsed time; a gap
+        longer than max_prediction_gap_s is predicted with the a-priori input bounds."""
+        if d.get("version") != STATE_VERSION:
+            raise ValueError(f"unknown localizer state version {d.get('version')!r}")
+        params = LocalizerParams(**d["params"])
+        boxes = [tuple(float(v) for v in b) for b in d["boxes"]]
+        loc = cls(params, [_to_box(b) for b in boxes], d["stamp_ns"])  # type: ignore[arg-type]
+        loc._boxes = boxes  # type: ignore[assignment]  # exact, not re-normalized
+        loc._masks = [int(m) for m in d["masks"]]
+        odo = d.get("odometry")
+        loc._odo = (
+            None if odo is None else (int(odo[0]), float(odo[1]), float(odo[2]), float(odo[3]), float(odo[4]))
+        )
+        loc._spans = deque(
+            (int(s[0]), int(s[1]), float(s[2]), float(s[3]), float(s[4]), float(s[5])) for s in d["spans"]
+        )
+        loc._n_obs = int(d["n_obs"])
+        loc._lost = bool(d["lost"])
+        loc._compass_misses = int(d["compass_misses"])
+        loc.counters = Counters(**d["counters"])
+        return loc
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _declare_lost(self) -> None:
+        if not self._lost:
+            self.counters.lost_events += 1
+        self._lost = True
+        self._masks = [0] * len(self._boxes)
+        self._n_obs = 0
+
+    def _apriori(self) -> tuple[Interval, Interval]:
+        p = self.params
+        return (-p.max_speed_m_s, p.max_speed_m_s), (-p.max_turn_rate_rad_s, p.max_turn_rate_rad_s)
+
+    def _clip(self, u1: Interval, u2: Interval) -> tuple[Interval, Interval]:
+        p = self.params
+        v, w = p.max_speed_m_s, p.max_turn_rate_rad_s
+        return (max(u1[0], -v), min(u1[1], v)), (max(u2[0], -w), min(u2[1], w))
+
+    def _bracket(self, new: tuple[int, float, float, float, float]) -> tuple[Interval, Interval]:
+        """Inputs valid from the state's time to the new sample's stamp."""
+        p = self.params
+        t_new, v_n, bv_n, w_n, bw_n = new
+        prev = self._odo
+        if prev is None:
+            # No earlier sample: extrapolate backwards from the new one.
+            span_ns = t_new - self._t_ns  # type: ignore[operator]
+            if span_ns > p.max_prediction_gap_s * 1e9:
+                self.counters.gaps += 1
+                return self._apriori()
+            g = _nextafter(span_ns / 1e9, _INF)
+            ev = _nextafter(bv_n + p.max_accel_m_s2 * g, _INF)
+            ew = _nextafter(bw_n + p.max_angular_accel_rad_s2 * g, _INF)
+            return self._clip(
+                (_nextafter(v_n - ev, -_INF), _nextafter(v_n + ev, _INF)),
+                (_nextafter(w_n - ew, -_INF), _nextafter(w_n + ew, _INF)),
+            )
+        t_p, v_p, bv_p, w_p, bw_p = prev
+        span_ns = t_new - t_p
+        if span_ns > p.max_prediction_gap_s * 1e9:
+            self.counters.gaps += 1
+            return self._apriori()
+        half = _nextafter(0.5 * span_ns / 1e9, _INF)
+        ea = _nextafter(p.max_accel_m_s2 * half, _INF)
+        eb = _nextafter(p.max_angular_accel_rad_s2 * half, _INF)
+        u1 = (
+            _nextafter(min(v_p - bv_p, v_n - bv_n) - ea, -_INF),
+            _nextafter(max(v_p + bv_p, v_n + bv_n) + ea, _INF),
+        )
+        u2 = (
+            _nextafter(min(w_p - bw_p, w_n - bw_n) - eb, -_INF),
+            _nextafter(max(w_p + bw_p, w_n + bw_n) + eb, _INF),
+        )
+        return self._clip(u1, u2)
+
+    def _extrapolate(self, t_ns: int) -> tuple[Interval, Interval]:
+        """Inputs valid from the state's time to t_ns, past the last odometry sample."""
+        p = self.params
+        prev = self._odo
+        if prev is None or t_ns - prev[0] > p.max_prediction_gap_s * 1e9:
+            self.counters.gaps += 1
+            return self._apriori()
+        t_p, v_p, bv_p, w_p, bw_p = prev
+        g = _nextafter((t_ns - t_p) / 1e9, _INF)
+        ev = _nextafter(bv_p + p.max_accel_m_s2 * g, _INF)
+        ew = _nextafter(bw_p + p.max_angular_accel_rad_s2 * g, _INF)
+        return self._clip(
+            (_nextafter(v_p - ev, -_INF), _nextafter(v_p + ev, _INF)),
+            (_nextafter(w_p - ew, -_INF), _nextafter(w_p + ew, _INF)),
+        )
+
+    def _advance(self, stamp_ns: int) -> InputStatus:
+        """Bring the state to stamp_ns for a measurement: APPLIED (predicted), DELAYED or STALE."""
+        if self._t_ns is None:
+            self._t_ns = stamp_ns
+            return InputStatus.APPLIED
+        if stamp_ns >= self._t_ns:
+            if stamp_ns > self._t_ns:
+                u1, u2 = self._extrapolate(stamp_ns)
+                self._predict(stamp_ns, u1, u2)
+            return InputStatus.APPLIED
+        if self._t_ns - stamp_ns <= self.params.max_latency_s * 1e9:
+            self.counters.delayed += 1
+            return InputStatus.DELAYED
+        self.counters.rejected_stale += 1
+        return InputStatus.STALE
+
+    def _slip(self, dt_hi_s: float) -> float:
+        p = self.params
+        rate = p.slip_m_s + (p.lost_growth_m_s if self._lost else 0.0)
+        if rate == 0.0:
+            return 0.0
+        return _nextafter(rate * dt_hi_s / p.tile_size_m, _INF)
+
+    def _predict(self, t1_ns: int, u1: Interval, u2: Interval) -> None:
+        t0_ns = self._t_ns
+        assert t0_ns is not None
+        if t1_ns <= t0_ns:
+            return
+        p = self.params
+        total_ns = t1_ns - t0_ns
+        n_sub = max(1, math.ceil(total_ns / (p.max_substep_s * 1e9)))
+        t = t0_ns
+        boxes = self._boxes
+        for i in range(n_sub):
+            t_next = t0_ns + (total_ns * (i + 1)) // n_sub
+            dt = _dt_s(t_next - t)
+            s_lo, s_hi = div_pos(*mul(u1[0], u1[1], dt[0], dt[1]), p.tile_size_m)
+            w_lo, w_hi = mul(u2[0], u2[1], dt[0], dt[1])
+            slip = self._slip(dt[1])
+            boxes = [predict_box(b, s_lo, s_hi, w_lo, w_hi, slip) for b in boxes]
+            t = t_next
+        self._boxes = boxes
+        self._t_ns = t1_ns
+        self.counters.predictions += 1
+        spans = self._spans
+        spans.append((t0_ns, t1_ns, u1[0], u1[1], u2[0], u2[1]))
+        horizon = t1_ns - int(p.max_latency_s * 1e9)
+        while spans and spans[0][1] < horizon:
+            spans.popleft()
+
+    def _span_inputs(self, since_ns: int) -> tuple[Interval, Interval]:
+        """Hull of the inputs integrated over [since_ns, now] as (speed [u1], heading change [w])."""
+        u1_lo = u2_lo = _INF
+        u1_hi = u2_hi = -_INF
+        covered = False
+        for t0, t1, a_lo, a_hi, b_lo, b_hi in reversed(self._spans):
+            if t1 <= since_ns:
+                break
+            u1_lo, u1_hi = min(u1_lo, a_lo), max(u1_hi, a_hi)
+            u2_lo, u2_hi = min(u2_lo, b_lo), max(u2_hi, b_hi)
+            if t0 <= since_ns:
+                covered = True
+                break
+        if not covered:
+            (u1_lo, u1_hi), (u2_lo, u2_hi) = self._apriori()
+        t_s = _dt_s(self._t_ns - since_ns)  # type: ignore[operator]
+        return (u1_lo, u1_hi), mul(u2_lo, u2_hi, t_s[0], t_s[1])
+
+    def _reduce(self) -> None:
+        """Drop dominated boxes, absorb near-duplicates, merge equal-trust overlaps, cap the count."""
+        frac = self.params.absorb_fraction
+        order = sorted(range(len(self._boxes)), key=lambda i: (self._masks[i].bit_count(), self._boxes[i][0]))
+        kept_b: list[Box6] = []
+        kept_m: list[int] = []
+        for i in order:
+            b = self._boxes[i]
+            m = self._masks[i]
+            absorbed = False
+            for k in range(len(kept_b)):
+                km = kept_m[k]
+                if km & ~m:
+                    continue  # the kept box is not at least as trusted on every observation
+                kb = kept_b[k]
+                if b[0] > kb[1] or kb[0] > b[1] or b[2] > kb[3] or kb[2] > b[3]:
+                    continue
+                ba = align_heading(kb, b)
+                if ba[4] > kb[5] or kb[4] > ba[5]:
+                    continue
+                if box_subset(ba, kb):
+                    absorbed = True
+                    break
+                h = box_hull(kb, ba)
+                if km == m or (
+                    (h[1] - h[0]) - (kb[1] - kb[0]) <= frac * (kb[1] - kb[0]) + 1e-12
+                    and (h[3] - h[2]) - (kb[3] - kb[2]) <= frac * (kb[3] - kb[2]) + 1e-12
+                    and (h[5] - h[4]) - (kb[5] - kb[4]) <= frac * (kb[5] - kb[4]) + 1e-12
+                ):
+                    kept_b[k] = h
+                    absorbed = True
+                    break
+            if not absorbed:
+                kept_b.append(b)
+                kept_m.append(m)
+        cap = self.params.max_boxes
+        while len(kept_b) > cap:
+            self._merge_closest(kept_b, kept_m)
+            self.counters.capped_merges += 1
+        self._boxes, self._masks = kept_b, kept_m
+
+    @staticmethod
+    def _merge_closest(boxes: list[Box6], masks: list[int]) -> None:
+        """Merge the pair whose hull is smallest (sum of widths, heading in quarter turns)."""
+        order = sorted(range(len(boxes)), key=lambda i: (boxes[i][0], boxes[i][2]))
+        best = None
+        best_cost = _INF
+        n = len(order)
+        for a in range(n):
+            for b in range(a + 1, min(n, a + 8)):
+                i, j = order[a], order[b]
+                h = box_hull(boxes[i], boxes[j])
+                cost = (h[1] - h[0]) + (h[3] - h[2]) + (h[5] - h[4]) / (0.5 * math.pi)
+                if cost < best_cost:
+                    best_cost, best = cost, (i, j)
+        assert best is not None
+        i, j = best
+        boxes[i] = box_hull(boxes[i], boxes[j])
+        masks[i] = masks[i] & masks[j]
+        del boxes[j]
+        del masks[j]
