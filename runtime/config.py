@@ -115,6 +115,8 @@ class ControllerConfig(Section):
     # weaving); kd [s] damps it without amplifying estimate noise much at 20 Hz.
     kp: NonNeg = 2.0
     kd: NonNeg = 0.3
+    # Low-pass [s] on ė: a raw 20 Hz difference of a noisy estimate flips the turn every tick.
+    d_filter_s: NonNeg = 0.1
     # Position loop [1/s]: the tracking error decays as exp(−k_dist·t) once the heading holds.
     k_dist: NonNeg = 0.8
     max_speed_m_s: Pos = 0.5
