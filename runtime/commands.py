@@ -50,7 +50,7 @@ def _up(args: argparse.Namespace) -> int:
         except LookupError as exc:
             print(f"tileloc up: {exc}", file=sys.stderr)
             return 2
-    sup = Supervisor(config, nodes, router=not args.no_router, verbose=args.verbose)
+    sup = Supervisor(config, nodes, router=not args.no_router, verbose=args.verbose, watchdog_s=args.watchdog)
     return asyncio.run(sup.run())
 
 
@@ -61,6 +61,13 @@ def _up_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("nodes", nargs="*", help=f"nodes to start (default: config `nodes`); registered: {names}")
     p.add_argument(
         "--no-router", action="store_true", help="connect to an existing router instead of hosting one"
+    )
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="kill and restart a node whose health/<node> is silent for S seconds (0: off; default 5)",
     )
 
 
