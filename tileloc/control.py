@@ -18,8 +18,11 @@ position error then obeys ė = −k_dist·e, which is why tracking converges.
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 TWO_PI = 2.0 * math.pi
 
@@ -217,3 +220,57 @@ def wheel_speeds(
 
 def _clamp(value: float, limit: float) -> float:
     return max(-limit, min(limit, value))
+
+
+# -- evaluation -------------------------------------------------------------------------------
+class StampedXY(Protocol):
+    """Anything with a stamp and a position: `sim/truth` (Truth) and `state/setpoint` messages."""
+
+    stamp_ns: int
+    x_m: float
+    y_m: float
+
+
+class StampedSetpoint(StampedXY, Protocol):
+    t_s: float  # path time: how long the setpoint has been moving (pauses while stopped)
+
+
+@dataclass(frozen=True)
+class TrackingStats:
+    """How far the robot (truth) was from the setpoint, after the path had run `settle_s`."""
+
+    rms_mm: float
+    max_mm: float
+    samples: int
+
+
+def tracking_stats(
+    setpoints: Sequence[StampedSetpoint], truths: Sequence[StampedXY], settle_s: float = 30.0
+) -> TrackingStats | None:
+    """Truth-vs-setpoint distance at each setpoint, truth interpolated linearly to its stamp.
+
+    Settling is counted in *path* time (`t_s`), not run time: the path clock waits for the first
+    estimate and pauses on every stop, so this skips the drive onto the path however long the
+    localizer took to start. Setpoints outside the span of truth samples are skipped rather than
+    extrapolated. None when nothing is left to measure (a run shorter than the settling time).
+    Both sequences must be in stamp order (as recorded).
+    """
+    stamps = [t.stamp_ns for t in truths]
+    errors_m: list[float] = []
+    for sp in setpoints:
+        if sp.t_s < settle_s:
+            continue
+        i = bisect.bisect_left(stamps, sp.stamp_ns)
+        if i >= len(stamps) or (stamps[i] != sp.stamp_ns and i == 0):
+            continue
+        if stamps[i] == sp.stamp_ns:
+            x, y = truths[i].x_m, truths[i].y_m
+        else:
+            a, b = truths[i - 1], truths[i]
+            f = (sp.stamp_ns - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
+            x, y = a.x_m + f * (b.x_m - a.x_m), a.y_m + f * (b.y_m - a.y_m)
+        errors_m.append(math.hypot(sp.x_m - x, sp.y_m - y))
+    if not errors_m:
+        return None
+    rms_m = math.sqrt(sum(e * e for e in errors_m) / len(errors_m))
+    return TrackingStats(rms_mm=1000.0 * rms_m, max_mm=1000.0 * max(errors_m), samples=len(errors_m))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import pytest
 
@@ -12,6 +13,7 @@ from tileloc.control import (
     Lissajous,
     PathPoint,
     Pose,
+    tracking_stats,
     wheel_speeds,
     wrap_angle,
 )
@@ -254,3 +256,48 @@ def test_kinematic_closed_loop_converges() -> None:
     settled = errors[int(30 / DT_S) :]
     assert max(settled) < 0.005
     assert errors[0] > 0.5
+
+
+# -- evaluation: tracking_stats ---------------------------------------------------------------
+@dataclass
+class XY:
+    stamp_ns: int
+    x_m: float
+    y_m: float
+
+
+@dataclass
+class SP(XY):
+    t_s: float
+
+
+def test_tracking_stats_interpolates_truth_and_skips_the_settling_time() -> None:
+    ns = 1_000_000_000
+    # Truth moves along x at 1 m/s, sampled at 10 Hz; setpoints sit 3 mm (or, early on, 1 m) off it.
+    truths = [XY(k * ns // 10, k / 10, 0.0) for k in range(101)]
+    setpoints = [
+        SP(k * ns // 20 + ns // 40, (k / 20 + 1 / 40), 0.004 if k % 2 else 0.002, k / 20) for k in range(200)
+    ]
+    setpoints[10] = SP(setpoints[10].stamp_ns, 5.0, 0.0, setpoints[10].t_s)  # a wild one before 1 s
+    stats = tracking_stats(setpoints, truths, settle_s=1.0)
+    assert stats is not None
+    assert stats.max_mm == pytest.approx(4.0)
+    assert stats.rms_mm == pytest.approx(math.sqrt((4.0**2 + 2.0**2) / 2), rel=1e-3)
+    # Setpoints beyond the last truth (t > 10 s) are not extrapolated.
+    assert stats.samples == sum(1 for s in setpoints if 1.0 <= s.t_s and s.stamp_ns <= truths[-1].stamp_ns)
+
+
+def test_tracking_stats_counts_settling_in_path_time() -> None:
+    ns = 1_000_000_000
+    truths = [XY(k * ns, 0.0, 0.0) for k in range(100)]
+    # The path clock was paused (t_s frozen at 0.5) for most of the run, far from the robot:
+    paused = [SP(k * ns, 1.0, 0.0, 0.5) for k in range(1, 90)]
+    running = [SP(k * ns, 0.0, 0.01, 0.5 + (k - 89)) for k in range(90, 99)]
+    stats = tracking_stats(paused + running, truths, settle_s=2.0)
+    assert stats is not None and stats.max_mm == pytest.approx(10.0) and stats.samples == 8
+
+
+def test_tracking_stats_is_none_for_a_run_shorter_than_settling() -> None:
+    truths = [XY(0, 0.0, 0.0), XY(10, 0.0, 0.0)]
+    assert tracking_stats([SP(5, 0.0, 0.0, 1.0)], truths, settle_s=30.0) is None
+    assert tracking_stats([SP(50, 0.0, 0.0, 40.0)], truths, settle_s=30.0) is None  # after truth ends
