@@ -129,6 +129,9 @@ class ControllerConfig(Section):
     # hull is wider than this in x or y: slower motion gives it more frames per tile to contract.
     wide_estimate_m: Pos = 0.05
     wide_speed_min: Prob = 0.3
+    # Dead-reckon the estimate from its stamp to now with the commanded wheel speeds (removes
+    # the speed × latency lead a camera-time estimate would otherwise cause).
+    predict_estimate: bool = True
 
 
 class CanConfig(Section):

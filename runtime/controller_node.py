@@ -15,7 +15,7 @@ D term are reset on every stop).
 
 from __future__ import annotations
 
-from tileloc.control import Controller, ControlParams, Lissajous, Pose
+from tileloc.control import Controller, ControlParams, Lissajous, Pose, predict
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Estimate, Estop, Setpoint, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
@@ -131,10 +131,15 @@ class ControllerNode(Node):
             return
         self.path_t_s += dt_s
         est = self.estimate
+        pose = Pose(est.x_m, est.y_m, est.heading_rad)
+        if self.cfg.predict_estimate:
+            # Carry the (camera-time) estimate forward to now with what the wheels were told.
+            age_s = min(max(0, now - est.stamp_ns), self.stale_ns) / NS
+            left, right = self.control.wheels_m_s
+            turn = (right - left) / self.config.robot.track_width_eff_m
+            pose = predict(pose, 0.5 * (left + right), turn, age_s)
         sp = self.path.at(self.path_t_s)
-        out = self.control.step(
-            sp, Pose(est.x_m, est.y_m, est.heading_rad), dt_s, speed_scale=self.speed_scale(est)
-        )
+        out = self.control.step(sp, pose, dt_s, speed_scale=self.speed_scale(est))
         self._publish_setpoint(now, moving=True)
         self._publish_wheels(out.left_m_s, out.right_m_s)
         self.ctx.set_detail("distance_m", round(out.distance_m, 4))

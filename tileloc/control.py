@@ -113,6 +113,26 @@ class Pose:
     heading_rad: float
 
 
+def predict(pose: Pose, speed_m_s: float, turn_rate_rad_s: float, dt_s: float) -> Pose:
+    """Dead-reckon `pose` forward by dt_s at constant speed and turn rate (an arc).
+
+    The estimate describes the robot when its camera frame was taken; steering from that stale
+    pose makes the robot lead the setpoint by speed × age. Carrying it forward with what the
+    wheels were told to do removes most of that lag.
+    """
+    if dt_s <= 0.0:
+        return pose
+    th = pose.heading_rad
+    dth = turn_rate_rad_s * dt_s
+    if abs(dth) < 1e-6:
+        mid = th + 0.5 * dth
+        dx, dy = speed_m_s * dt_s * math.cos(mid), speed_m_s * dt_s * math.sin(mid)
+    else:
+        r = speed_m_s / turn_rate_rad_s
+        dx, dy = r * (math.sin(th + dth) - math.sin(th)), -r * (math.cos(th + dth) - math.cos(th))
+    return Pose(pose.x_m + dx, pose.y_m + dy, wrap_angle(th + dth))
+
+
 @dataclass(frozen=True)
 class ControlOutput:
     """One tick's command and the terms that produced it (for health/diagnostics)."""

@@ -4,6 +4,7 @@ and a closed loop on an in-test kinematic plant that reports its own pose as a p
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import pytest
@@ -257,12 +258,14 @@ class Plant(Node):
     outputs = ("state/estimate",)
     tick_hz = 200.0
     estimate_every = 6  # ticks: ~33 Hz, a camera's rate
+    latency_ticks = 0  # report the pose this many ticks late (stamped with its own time)
 
     def start(self) -> None:
         x, y, th = self.config.robot.initial_pose
         self.x_m, self.y_m, self.heading_rad = x, y, th
         self.left_m_s = self.right_m_s = 0.0
         self.ticks = 0
+        self.history: deque[tuple[int, float, float, float]] = deque(maxlen=self.latency_ticks + 1)
 
     def on_wheels(self, msg: WheelCommand) -> None:
         self.left_m_s, self.right_m_s = msg.left_m_s, msg.right_m_s
@@ -275,17 +278,18 @@ class Plant(Node):
         self.y_m += v * math.sin(self.heading_rad) * dt
         self.heading_rad = math.remainder(self.heading_rad + w * dt, 2 * math.pi)
         self.ticks += 1
-        if self.ticks % self.estimate_every == 0:
-            self.ctx.publish(
-                "state/estimate",
-                estimate(self.ctx.now_ns(), self.x_m, self.y_m, self.heading_rad, half_width_m=0.003),
-            )
+        self.history.append((self.ctx.now_ns(), self.x_m, self.y_m, self.heading_rad))
+        if self.ticks % self.estimate_every == 0 and len(self.history) > self.latency_ticks:
+            stamp_ns, x, y, th = self.history[0]
+            self.ctx.publish("state/estimate", estimate(stamp_ns, x, y, th, half_width_m=0.003))
 
 
-def closed_loop(config: Config, duration_s: float, settle_s: float) -> tuple[list[float], list[float]]:
+def closed_loop(
+    config: Config, duration_s: float, settle_s: float, plant: type[Plant] = Plant
+) -> tuple[list[float], list[float]]:
     """Tracking error |setpoint − plant pose| at every setpoint (all, and after settling)."""
     ls = Lockstep(config)
-    plant_host = ls.add(Plant)
+    plant_host = ls.add(plant)
     ls.add(ControllerNode)
     errors: list[tuple[int, float]] = []
 
@@ -313,3 +317,19 @@ def test_closed_loop_recovers_from_a_lap_start_far_off_and_facing_away() -> None
     every, settled = closed_loop(config, duration_s=90.0, settle_s=30.0)
     assert every[0] > 1.0
     assert 1000 * max(settled) < 20.0
+
+
+class LatePlant(Plant):
+    latency_ticks = 20  # 100 ms: a slow vision pipeline
+
+
+@pytest.mark.parametrize("predict", [True, False])
+def test_estimate_latency_is_carried_forward(predict: bool) -> None:
+    """A 100 ms old estimate would make the robot lead the setpoint by ~speed × 0.1 s = 10 mm."""
+    config = load_config(overrides=[f"controller.predict_estimate={str(predict).lower()}"])
+    _, settled = closed_loop(config, duration_s=90.0, settle_s=30.0, plant=LatePlant)
+    max_mm = 1000 * max(settled)
+    if predict:
+        assert max_mm < 5.0
+    else:
+        assert max_mm > 7.0  # the lag the prediction removes (shows the other case can fail)

@@ -13,6 +13,7 @@ from tileloc.control import (
     Lissajous,
     PathPoint,
     Pose,
+    predict,
     tracking_stats,
     wheel_speeds,
     wrap_angle,
@@ -301,3 +302,12 @@ def test_tracking_stats_is_none_for_a_run_shorter_than_settling() -> None:
     truths = [XY(0, 0.0, 0.0), XY(10, 0.0, 0.0)]
     assert tracking_stats([SP(5, 0.0, 0.0, 1.0)], truths, settle_s=30.0) is None
     assert tracking_stats([SP(50, 0.0, 0.0, 40.0)], truths, settle_s=30.0) is None  # after truth ends
+
+
+def test_predict_follows_lines_and_arcs() -> None:
+    p = predict(Pose(1.0, 2.0, 0.0), 0.5, 0.0, 2.0)
+    assert (p.x_m, p.y_m, p.heading_rad) == pytest.approx((2.0, 2.0, 0.0))
+    # A quarter circle of radius 1 m to the left: from (0, 0) facing +x to (1, 1) facing +y.
+    q = predict(Pose(0.0, 0.0, 0.0), math.pi / 2, math.pi / 2, 1.0)
+    assert (q.x_m, q.y_m, q.heading_rad) == pytest.approx((1.0, 1.0, math.pi / 2))
+    assert predict(Pose(0.0, 0.0, 1.0), 1.0, 1.0, -0.1) == Pose(0.0, 0.0, 1.0)
