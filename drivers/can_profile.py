@@ -1,0 +1,248 @@
+"""The Saturn CAN profile: frame ids, object indices, scalings and wiring, loaded from data files.
+
+Both sides of the bus read this: the CAN driver (`tileloc.drivers.can`) and the Saturn CAN emulator
+(`tileloc.sim.can_emulator`), so the robot and its simulation cannot drift apart. The numbers live in
+user-editable files shipped beside this module: `saturn_can.yaml` (wiring, gearing, timeouts),
+`saturn_sbg.dbc` (SBG Ellipse CAN frames, for cantools) and `roboteq.eds` (Roboteq object
+dictionary subset, for canopen). `can.profile` in the config points at another YAML.
+
+This module also holds the few bytes of CANopen SDO framing the driver needs: canopen's own
+`SdoClient` blocks waiting for each answer, which a node driven from `tick()` in a lockstep
+executor must never do, so the driver runs a non-blocking client over these helpers instead.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import canopen
+import cantools
+import yaml
+
+from tileloc.runtime.config import Config
+
+PACKAGED_PROFILE = Path(__file__).with_name("saturn_can.yaml")
+SIDES = ("left", "right")
+CONTROLLERS = ("front", "back")
+SBG_DEFAULT_BASE_ID = 0x100
+
+# CANopen SDO (CiA 301): request on 0x600 + node, answer on 0x580 + node, 8-byte payloads.
+SDO_RX_BASE = 0x600
+SDO_TX_BASE = 0x580
+SDO_HEAD = struct.Struct("<BHB")
+SDO_ABORT = struct.Struct("<BHBL")
+CCS_DOWNLOAD = 1  # client command specifiers (top 3 bits of byte 0)
+CCS_UPLOAD = 2
+SCS_UPLOAD = 2  # server command specifiers
+SCS_DOWNLOAD = 3
+SCS_ABORT = 4
+ABORT_VALUE_RANGE = 0x06090030  # "value range of parameter exceeded"
+
+
+class ProfileError(ValueError):
+    """A profile file that does not describe a usable robot; the text names the file and key."""
+
+
+@dataclass(frozen=True)
+class RoboteqProfile:
+    command_index: int
+    speed_index: int
+    estop_index: int
+    release_index: int
+    channels: dict[str, int]  # side → motor channel (= object subindex)
+    sign: dict[str, int]  # side → +1/−1
+    max_rpm: float
+    gear_ratio: float
+    watchdog_s: float
+    sdo_timeout_s: float
+    silent_s: float
+    max_feedback_rpm: float
+
+
+@dataclass(frozen=True)
+class SbgProfile:
+    heading_sign: float
+    heading_offset_rad: float
+    rate_sign: float
+    accuracy_sigmas: float
+    stale_s: float
+    status_period_s: float
+
+
+@dataclass(frozen=True)
+class CanProfile:
+    path: Path
+    roboteq: RoboteqProfile
+    sbg: SbgProfile
+    db: cantools.database.can.Database
+    od: canopen.ObjectDictionary
+
+    # -- SBG ---------------------------------------------------------------------------------
+    def sbg_frames(self, base_id: int) -> dict[int, cantools.database.can.Message]:
+        """Arbitration id → DBC message, shifted from the SBG default base 0x100 to `base_id`."""
+        shift = base_id - SBG_DEFAULT_BASE_ID
+        return {m.frame_id + shift: m for m in self.db.messages}
+
+    def sbg_id(self, name: str, base_id: int) -> int:
+        return self.db.get_message_by_name(name).frame_id + base_id - SBG_DEFAULT_BASE_ID
+
+    # -- Roboteq -----------------------------------------------------------------------------
+    def command_limits(self) -> tuple[int, int]:
+        var = self.od[self.roboteq.command_index][self.roboteq.channels["left"]]
+        lo = -1000 if var.min is None else int(var.min)
+        hi = 1000 if var.max is None else int(var.max)
+        return lo, hi
+
+    def m_s_per_rpm(self, wheel_radius_m: float) -> float:
+        """Wheel surface speed (m/s) for one motor RPM: through the gearbox, around the wheel."""
+        return 2.0 * math.pi * wheel_radius_m / 60.0 / self.roboteq.gear_ratio
+
+    def wheel_to_command(self, v_m_s: float, side: str, wheel_radius_m: float) -> float:
+        """Wheel speed → Roboteq motor command (closed-loop speed: 1000 ≙ max_rpm), unclamped."""
+        rpm = v_m_s / self.m_s_per_rpm(wheel_radius_m)
+        return self.roboteq.sign[side] * rpm / self.roboteq.max_rpm * 1000.0
+
+    def command_to_wheel(self, command: float, side: str, wheel_radius_m: float) -> float:
+        rpm = self.roboteq.sign[side] * command / 1000.0 * self.roboteq.max_rpm
+        return rpm * self.m_s_per_rpm(wheel_radius_m)
+
+    def rpm_to_wheel(self, rpm: float, side: str, wheel_radius_m: float) -> float:
+        return self.roboteq.sign[side] * rpm * self.m_s_per_rpm(wheel_radius_m)
+
+    def wheel_to_rpm(self, v_m_s: float, side: str, wheel_radius_m: float) -> float:
+        return self.roboteq.sign[side] * v_m_s / self.m_s_per_rpm(wheel_radius_m)
+
+    def var(self, index: int, subindex: int = 0) -> Any:
+        obj = self.od[index]
+        return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
+
+
+def _get(tree: dict[str, Any], key: str, where: Path, kind: type = float) -> Any:
+    node: Any = tree
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise ProfileError(f"{where}: missing key {key}")
+        node = node[part]
+    try:
+        return kind(node)
+    except (TypeError, ValueError):
+        raise ProfileError(f"{where}: {key} = {node!r} is not a {kind.__name__}") from None
+
+
+@lru_cache(maxsize=8)
+def load_profile_file(path: str) -> CanProfile:
+    """Parse a profile YAML and the DBC/EDS it names (cached: both sides of a lockstep run share it)."""
+    p = Path(path)
+    try:
+        tree = yaml.safe_load(p.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ProfileError(f"{p}: cannot read the CAN profile: {exc}") from None
+    r = {
+        "channels": {s: _get(tree, f"roboteq.channels.{s}", p, int) for s in SIDES},
+        "sign": {s: _get(tree, f"roboteq.sign.{s}", p, int) for s in SIDES},
+    }
+    for s in SIDES:
+        if r["sign"][s] not in (1, -1):
+            raise ProfileError(f"{p}: roboteq.sign.{s} must be 1 or -1")
+    roboteq = RoboteqProfile(
+        command_index=_get(tree, "roboteq.command_index", p, int),
+        speed_index=_get(tree, "roboteq.speed_index", p, int),
+        estop_index=_get(tree, "roboteq.estop_index", p, int),
+        release_index=_get(tree, "roboteq.release_index", p, int),
+        channels=r["channels"],
+        sign=r["sign"],
+        max_rpm=_get(tree, "roboteq.max_rpm", p),
+        gear_ratio=_get(tree, "roboteq.gear_ratio", p),
+        watchdog_s=_get(tree, "roboteq.watchdog_s", p),
+        sdo_timeout_s=_get(tree, "roboteq.sdo_timeout_s", p),
+        silent_s=_get(tree, "roboteq.silent_s", p),
+        max_feedback_rpm=_get(tree, "roboteq.max_feedback_rpm", p),
+    )
+    sbg = SbgProfile(
+        heading_sign=_get(tree, "sbg.heading_sign", p),
+        heading_offset_rad=_get(tree, "sbg.heading_offset_rad", p),
+        rate_sign=_get(tree, "sbg.rate_sign", p),
+        accuracy_sigmas=_get(tree, "sbg.accuracy_sigmas", p),
+        stale_s=_get(tree, "sbg.stale_s", p),
+        status_period_s=_get(tree, "sbg.status_period_s", p),
+    )
+    dbc = p.parent / _get(tree, "dbc", p, str)
+    eds = p.parent / _get(tree, "eds", p, str)
+    try:
+        db = cantools.database.load_file(str(dbc))
+    except Exception as exc:  # cantools raises several parse error types
+        raise ProfileError(f"{dbc}: cannot load the DBC: {exc}") from None
+    try:
+        od = canopen.import_od(str(eds))
+    except Exception as exc:
+        raise ProfileError(f"{eds}: cannot load the EDS: {exc}") from None
+    for index in (roboteq.command_index, roboteq.speed_index):
+        for s in SIDES:
+            try:
+                od[index][roboteq.channels[s]]
+            except (KeyError, TypeError):
+                raise ProfileError(f"{eds}: no object 0x{index:04X} sub {roboteq.channels[s]}") from None
+    for name in (
+        "SBG_ECAN_MSG_EKF_EULER",
+        "SBG_ECAN_MSG_EKF_ORIENTATION_ACC",
+        "SBG_ECAN_MSG_IMU_GYRO",
+        "SBG_ECAN_MSG_STATUS_03",
+    ):
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise ProfileError(f"{dbc}: no message {name}") from None
+    return CanProfile(path=p, roboteq=roboteq, sbg=sbg, db=db, od=od)
+
+
+def load_profile(config: Config) -> CanProfile:
+    return load_profile_file(str(Path(config.can.profile) if config.can.profile else PACKAGED_PROFILE))
+
+
+def node_ids(config: Config) -> dict[str, int]:
+    return {"front": config.can.front_node_id, "back": config.can.back_node_id}
+
+
+# -- SDO framing (expedited transfers only: every object here fits in 4 bytes) ------------------
+def sdo_download(index: int, subindex: int, raw: bytes) -> bytes:
+    """Client request: write `raw` (1–4 bytes) to index:subindex, size indicated."""
+    n = len(raw)
+    if not 1 <= n <= 4:
+        raise ValueError(f"expedited SDO carries 1–4 bytes, not {n}")
+    command = (CCS_DOWNLOAD << 5) | ((4 - n) << 2) | 0x3
+    return SDO_HEAD.pack(command, index, subindex) + raw + bytes(4 - n)
+
+
+def sdo_upload(index: int, subindex: int) -> bytes:
+    """Client request: read index:subindex."""
+    return SDO_HEAD.pack(CCS_UPLOAD << 5, index, subindex) + bytes(4)
+
+
+@dataclass(frozen=True)
+class SdoAnswer:
+    kind: str  # "download" (write acknowledged), "upload" (value read), "abort"
+    index: int
+    subindex: int
+    data: bytes = b""  # upload: the value's bytes
+    abort_code: int = 0
+
+
+def parse_sdo_answer(payload: bytes) -> SdoAnswer | None:
+    """A server answer, or None when the frame is not a well-formed expedited answer."""
+    if len(payload) != 8:
+        return None
+    command, index, subindex = SDO_HEAD.unpack_from(payload)
+    scs = command >> 5
+    if scs == SCS_DOWNLOAD:
+        return SdoAnswer("download", index, subindex)
+    if scs == SCS_ABORT:
+        return SdoAnswer("abort", index, subindex, abort_code=SDO_ABORT.unpack(payload)[3])
+    if scs == SCS_UPLOAD and command & 0x2:  # expedited
+        n = 4 - ((command >> 2) & 0x3) if command & 0x1 else 4
+        return SdoAnswer("upload", index, subindex, data=bytes(payload[4 : 4 + n]))
+    return None

@@ -1,0 +1,35 @@
+# Saturn CAN profile: which device speaks which frames, and how raw numbers become SI units.
+# The CAN driver (drivers/can.py) and the Saturn CAN emulator (sim/can_emulator.py) both read it,
+# so a change here changes the robot and its simulation together. For another robot copy this
+# file, edit it, and set `can.profile: /path/to/copy.yaml` (relative file names below are
+# resolved beside the profile). Node ids and the SBG identifier base are in the config (`can.*`).
+
+dbc: saturn_sbg.dbc          # SBG Ellipse CAN frames: identifiers, scalings, valid ranges
+eds: roboteq.eds             # Roboteq object dictionary subset: objects, data types, limits
+
+roboteq:
+  # Objects (index, and subindex = motor channel); their types and limits come from the EDS.
+  command_index: 0x2000      # Set Motor Command, -1000..1000 (closed-loop speed: fraction of max_rpm)
+  speed_index: 0x2103        # Read Encoder Motor Speed, RPM at the motor shaft
+  estop_index: 0x200C        # Emergency Shutdown (EX): latches the outputs off
+  release_index: 0x200D      # Release Shutdown (MG)
+  # Wiring: which channel drives which side, and the sign that makes +command roll forwards
+  # (the right-hand motors are mounted mirrored).
+  channels: {left: 1, right: 2}
+  sign: {left: 1, right: -1}
+  max_rpm: 1000              # the controllers' MXRPM: motor RPM at command 1000
+  gear_ratio: 20.0           # motor turns per wheel turn
+  watchdog_s: 1.0            # the controllers' own command timeout (RWD): outputs 0 past it
+  sdo_timeout_s: 0.05        # an SDO answer later than this counts as lost
+  silent_s: 0.3              # no SDO answer at all for this long: the controller is reported silent
+  max_feedback_rpm: 1500     # speed readings beyond this are implausible: dropped and counted
+
+sbg:
+  # SBG yaw is in NED (clockwise from north, z down); tileloc headings turn counter-clockwise:
+  # heading_rad = heading_sign * yaw + heading_offset_rad (mounting yaw and map frame).
+  heading_sign: -1
+  heading_offset_rad: 0.0
+  rate_sign: -1              # yaw rate from GYRO_Z (body z down)
+  accuracy_sigmas: 3.0       # accuracy_rad = max(sigmas * YAW_ACC, compass.bound_rad)
+  stale_s: 0.25              # rate/accuracy/status older than this are not used
+  status_period_s: 1.0       # (emulator) how often STATUS_03 is sent
