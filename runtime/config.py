@@ -94,9 +94,17 @@ class LocalizerConfig(Section):
     max_boxes: PosInt = 16
     q_window: PosInt = 5
     q_outliers: Annotated[int, msgspec.Meta(ge=0)] = 1
+    # Unmodelled lateral motion (skid-steer side slip) the position bound allows, per second.
+    slip_m_s: NonNeg = 0.01
+    # Measurements (images) up to this much older than the state are still applied.
+    max_latency_s: Pos = 0.5
+    # Relative uncertainty of the turn rate from wheel speeds (effective track width, slip).
+    turn_rate_bound_rel: NonNeg = 0.25
+    # Persist the state here (atomic write, every state_period_s) and resume from it on start.
     state_file: str = ""
     state_period_s: Pos = 1.0
-    stale_input_s: Pos = 0.5
+    # Without images, publish a predicted estimate every this many seconds.
+    predict_period_s: Pos = 0.1
 
 
 class ControllerConfig(Section):

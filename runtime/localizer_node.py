@@ -1,0 +1,190 @@
+"""Node `localizer`: camera frames, compass and odometry in; the guaranteed pose set out.
+
+Each frame goes through vision (tileloc.vision) to the tile parameters y ± bound, published on
+`state/observation`; the pure localizer (tileloc.localizer) integrates odometry and compass up to
+each stamp and contracts with "x ~ y". An estimate is published after every frame, and, when no
+frame has come for `localizer.predict_period_s`, from prediction alone (the set grows, the status
+says so), so the controller sees a lost camera as a widening set, not as silence.
+
+The state is persisted (atomic write, `localizer.state_file`, every `state_period_s` of input time)
+and resumed on start: the first input after a restart predicts over the gap with the a-priori
+bounds, so the truth stays enclosed across a crash.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from tileloc.localizer import Estimate as CoreEstimate
+from tileloc.localizer import InputStatus, Localizer
+from tileloc.runtime import messages as m
+from tileloc.runtime.config import Config
+from tileloc.runtime.models import camera_model, localizer_params
+from tileloc.runtime.node import Context, Node
+from tileloc.vision import TileObserver
+
+_INF = math.inf
+
+
+def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
+    """[iv]·k for k > 0, rounded outward so the metric box still encloses the tile-unit one."""
+    return math.nextafter(iv[0] * k, -_INF), math.nextafter(iv[1] * k, _INF)
+
+
+def to_message(est: CoreEstimate, size_m: float, image_stamp_ns: int, stamp_ns: int) -> m.Estimate:
+    """The core's estimate (tile units) as the wire's (metres)."""
+
+    def box(b: Any) -> m.Box:
+        return (_scale_out(b[0], size_m), _scale_out(b[1], size_m), (b[2][0], b[2][1]))
+
+    x1, x2, x3 = est.point
+    counters = {k: int(v) for k, v in vars(est.counters).items()}
+    return m.Estimate(
+        stamp_ns=stamp_ns,
+        status=est.status,  # type: ignore[arg-type]
+        hypotheses=[m.Hypothesis(box=box(h.box), support=h.support) for h in est.hypotheses],
+        hull=box(est.hull),
+        x_m=x1 * size_m,
+        y_m=x2 * size_m,
+        heading_rad=x3,
+        image_stamp_ns=image_stamp_ns,
+        counters=counters,
+    )
+
+
+class LocalizerNode(Node):
+    name = "localizer"
+    inputs = {
+        "camera/image": "on_image",
+        "sensors/compass": "on_compass",
+        "sensors/odometry": "on_odometry",
+    }
+    outputs = ("state/observation", "state/estimate")
+    tick_hz = 20.0
+
+    def __init__(self, config: Config, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        self.size_m = config.tiles.size_m
+        self.params = localizer_params(config)
+        self.observer = TileObserver(camera_model(config), method=config.camera.vision_method)
+        self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None
+        self.loc = self._initial()
+        self._last_estimate_ns: int | None = None
+        self._last_saved_ns: int | None = None
+        self._last_image_ns = 0
+
+    # -- start and persistence -------------------------------------------------------------------
+    def _initial(self) -> Localizer:
+        if self.state_path is not None and self.state_path.exists():
+            try:
+                saved = json.loads(self.state_path.read_text())
+                loc = Localizer.from_dict(saved["localizer"])
+                self.ctx.count("resumed")
+                self.ctx.log.warning("resume", f"localizer: resumed from {self.state_path}")
+                return loc
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                self.ctx.count("resume_failed")
+                self.ctx.log.warning("resume", f"localizer: cannot resume from {self.state_path}: {exc}")
+        r = self.config.robot
+        L = self.size_m
+        x_m, y_m, heading = r.initial_pose
+        if r.start == "tile":
+            return Localizer.known_tile(self.params, (math.floor(x_m / L), math.floor(y_m / L)))
+        bx, by, bh = r.initial_bound
+        return Localizer.around(self.params, (x_m / L, y_m / L, heading), (bx / L, by / L, bh))
+
+    def _save(self) -> None:
+        stamp = self.loc.stamp_ns
+        if self.state_path is None or stamp is None:
+            return
+        period_ns = int(self.config.localizer.state_period_s * 1e9)
+        if self._last_saved_ns is not None and stamp - self._last_saved_ns < period_ns:
+            return
+        tmp = self.state_path.with_name(self.state_path.name + ".tmp")
+        try:
+            self.state_path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps({"stamp_ns": stamp, "localizer": self.loc.to_dict()}))
+            os.replace(tmp, self.state_path)  # atomic: a crash leaves the old or the new state
+            self._last_saved_ns = stamp
+        except OSError as exc:
+            self.ctx.count("save_failed")
+            self.ctx.log.warning("save", f"localizer: cannot save state to {self.state_path}: {exc}")
+
+    # -- inputs ------------------------------------------------------------------------------------
+    def _account(self, kind: str, status: InputStatus) -> None:
+        if status not in (InputStatus.APPLIED, InputStatus.DELAYED):
+            self.ctx.count(f"{kind}_{status.value}")
+
+    def on_compass(self, msg: m.Compass) -> None:
+        bound = max(self.config.compass.bound_rad, msg.accuracy_rad)
+        self._account("compass", self.loc.on_compass(msg.stamp_ns, msg.heading_rad, bound))
+
+    def on_odometry(self, msg: m.Odometry) -> None:
+        odo = self.config.odometry
+        speed_bound = msg.speed_bound_m_s or odo.bound_abs_m_s + odo.bound_rel * abs(msg.speed_m_s)
+        turn_bound = (
+            2 * speed_bound / self.config.robot.track_width_eff_m
+            + self.config.localizer.turn_rate_bound_rel * abs(msg.turn_rate_rad_s)
+        )
+        status = self.loc.on_odometry(
+            msg.stamp_ns, msg.speed_m_s, msg.turn_rate_rad_s, speed_bound, turn_bound
+        )
+        self._account("odometry", status)
+
+    def on_image(self, msg: m.Image) -> None:
+        if msg.stamp_ns <= self._last_image_ns:
+            self.ctx.count("image_out_of_order")  # a replayed or duplicated frame
+            return
+        self._last_image_ns = msg.stamp_ns
+        try:
+            obs = self.observer.observe(msg.pixels)
+        except (TypeError, ValueError) as exc:  # a frame of the wrong size for this camera model
+            self.ctx.count("image_unusable")
+            self.ctx.log.warning("image", f"localizer: unusable frame: {exc}")
+            return
+        if obs is None:
+            self.ctx.count("image_unreadable")
+            self.loc.predict_to(max(msg.stamp_ns, self.loc.stamp_ns or 0))
+        else:
+            self.ctx.publish(
+                "state/observation",
+                m.Observation(
+                    stamp_ns=msg.stamp_ns,
+                    image_stamp_ns=msg.stamp_ns,
+                    y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
+                    bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
+                    quality={k: float(v) for k, v in obs.quality.items() if _finite_number(v)},
+                ),
+            )
+            self._account("observation", self.loc.on_observation(msg.stamp_ns, obs.y, obs.bound))
+        self._publish(msg.stamp_ns)
+
+    def tick(self) -> None:
+        """Without frames, publish the predicted set at predict_period_s so consumers see it grow."""
+        stamp = self.loc.stamp_ns
+        if stamp is None:
+            return
+        period_ns = int(self.config.localizer.predict_period_s * 1e9)
+        if self._last_estimate_ns is None or stamp - self._last_estimate_ns >= period_ns:
+            self._publish(0)
+
+    def _publish(self, image_stamp_ns: int) -> None:
+        est = self.loc.estimate()
+        stamp = est.stamp_ns if est.stamp_ns is not None else self.ctx.now_ns()
+        self.ctx.set_status(est.status)
+        self.ctx.set_detail("boxes", len(est.hypotheses))
+        self.ctx.publish("state/estimate", to_message(est, self.size_m, image_stamp_ns, stamp))
+        self._last_estimate_ns = stamp
+        self._save()
+
+    def stop(self) -> None:
+        self._last_saved_ns = None
+        self._save()
+
+
+def _finite_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)

@@ -1,0 +1,162 @@
+"""The localizer node in lockstep: rendered frames + compass + odometry from a known motion."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tileloc.render import Effects, FloorModel, render
+from tileloc.runtime import messages as m
+from tileloc.runtime.config import Config, load_config
+from tileloc.runtime.localizer_node import LocalizerNode
+from tileloc.runtime.lockstep import NS, Lockstep
+from tileloc.runtime.models import camera_model
+from tileloc.runtime.node import Node
+
+
+class CirclePlant(Node):
+    """Drives a circle (0.2 m/s, 0.4 rad/s) and publishes what the sensors would say.
+
+    Compass ±0.005 rad and speed ±0.005 m/s of uniform noise (inside the configured bounds),
+    frames at 10 Hz rendered from the true pose; `blackout` (start_s, end_s) sends no frames.
+    """
+
+    name = "plant"
+    outputs = ("camera/image", "sensors/compass", "sensors/odometry", "sim/truth")
+    tick_hz = 50.0
+    blackout: tuple[float, float] = (-1.0, -1.0)
+
+    def start(self) -> None:
+        self.x_m, self.y_m, self.h = self.config.robot.initial_pose
+        self.v, self.w = 0.2, 0.4
+        self.rng = np.random.default_rng(7)
+        self.cam = camera_model(self.config)
+        self.floor = FloorModel(grout_width_tiles=0.04, marble_amplitude=8.0)
+        self.n = 0
+        self.truth: list[tuple[int, float, float, float]] = []
+
+    def tick(self) -> None:
+        dt = 1 / self.tick_hz
+        self.h += self.w * dt / 2
+        self.x_m += self.v * math.cos(self.h) * dt
+        self.y_m += self.v * math.sin(self.h) * dt
+        self.h += self.w * dt / 2
+        now = self.ctx.now_ns()
+        self.truth.append((now, self.x_m, self.y_m, self.h))
+        u = self.rng.uniform
+        self.ctx.publish(
+            "sensors/compass",
+            m.Compass(
+                stamp_ns=now,
+                heading_rad=math.remainder(self.h + u(-0.005, 0.005), math.tau),
+                accuracy_rad=0.01,
+            ),
+        )
+        v = self.v + u(-0.005, 0.005)
+        self.ctx.publish(
+            "sensors/odometry",
+            m.Odometry(stamp_ns=now, v_left_m_s=v, v_right_m_s=v, speed_m_s=v, turn_rate_rad_s=self.w),
+        )
+        self.n += 1
+        t_s = now / NS
+        if self.n % 5 == 0 and not (self.blackout[0] <= t_s < self.blackout[1]):
+            L = self.config.tiles.size_m
+            img = render(
+                (self.x_m / L, self.y_m / L, self.h), self.cam, self.floor, Effects(noise_sigma=3.0), self.rng
+            )
+            header = m.ImageHeader(stamp_ns=now, width=img.shape[1], height=img.shape[0])
+            self.ctx.publish("camera/image", m.Image(header, img))
+
+
+def contains(est: m.Estimate, x: float, y: float, h: float) -> bool:
+    for hyp in est.hypotheses:
+        (xl, xh), (yl, yh), (hl, hh) = hyp.box
+        dh = (h - hl) % math.tau
+        if xl <= x <= xh and yl <= y <= yh and dh <= hh - hl:
+            return True
+    return False
+
+
+def run(config: Config, seconds: float, plant_cls: type[CirclePlant] = CirclePlant):
+    ls = Lockstep(config)
+    estimates: list[m.Estimate] = []
+    ls.tap(lambda path, msg, *_: estimates.append(msg) if path == "state/estimate" else None)
+    plant = ls.add(plant_cls)
+    loc = ls.add(LocalizerNode)
+    ls.run_for(seconds)
+    ls.stop()
+    truth = {t: (x, y, h) for t, x, y, h in plant.node.truth}
+    return estimates, truth, loc
+
+
+def small_config(**extra: str) -> Config:
+    sets = [
+        "camera.width=320",
+        "camera.height=240",
+        "camera.px_per_tile=80",
+        "robot.initial_pose=[0.5, 0.4, 0.3]",
+    ]
+    return load_config(overrides=sets + [f"{k}={v}" for k, v in extra.items()])
+
+
+def test_truth_stays_enclosed_and_the_set_stays_small() -> None:
+    estimates, truth, loc = run(small_config(), 8.0)
+    assert len(estimates) >= 75  # one per frame at 10 Hz
+    best, hull = [], []
+    for est in estimates:
+        assert est.stamp_ns in truth
+        assert contains(est, *truth[est.stamp_ns]), est
+        assert est.status == "tracking"
+        best.append(est.hypotheses[0].box[0][1] - est.hypotheses[0].box[0][0])
+        hull.append(est.hull[0][1] - est.hull[0][0])
+    # Metres. The best-supported box is about the observation's ±1 mm; the hull also holds the
+    # q-relaxed hypotheses that skip one observation, so it is wider, but far below a tile.
+    assert float(np.median(best)) < 0.005
+    assert float(np.median(hull)) < 0.05
+    assert loc.rejected == {}
+    assert loc.published["state/observation"] >= 75
+
+
+def test_camera_blackout_grows_the_set_keeps_the_truth_and_relocks() -> None:
+    # One second without frames: the set grows by about ±5 cm, less than half a 0.166 m tile, so
+    # the lattice shift stays known and the first good frames re-lock to one hypothesis. (A longer
+    # blackout lets the set span tiles: on identical tiles that ambiguity cannot be resolved.)
+    class Blackout(CirclePlant):
+        blackout = (2.0, 3.0)
+
+    estimates, truth, _ = run(small_config(), 5.0, Blackout)
+    dark = [e for e in estimates if 2.05 * NS <= e.stamp_ns < 3.0 * NS]
+    assert dark and all(e.image_stamp_ns == 0 for e in dark)  # predicted-only estimates
+    assert len(dark) >= 9  # predict_period_s = 0.1: the controller is never left without news
+    for est in estimates:
+        assert contains(est, *truth[est.stamp_ns])
+    w = [e.hull[0][1] - e.hull[0][0] for e in dark]
+    assert w[-1] > 2 * w[0]  # the set grows without frames
+    after = [e for e in estimates if e.stamp_ns >= 4.0 * NS]  # within 1 s of frames returning
+    assert after and all(e.status == "tracking" for e in after)
+    assert all(e.hypotheses[0].box[0][1] - e.hypotheses[0].box[0][0] < 0.005 for e in after)
+
+
+def test_state_is_persisted_and_resumed_across_a_restart(tmp_path: Path) -> None:
+    state = tmp_path / "loc.json"
+    config = small_config(**{"localizer.state_file": str(state), "localizer.state_period_s": "0.5"})
+    estimates, truth, _ = run(config, 3.0)
+    assert state.exists()
+    saved_stamp = __import__("json").loads(state.read_text())["stamp_ns"]
+    assert saved_stamp >= 2 * NS
+    # A new node resumes from the file: its first estimate covers the gap from the saved stamp.
+    ls = Lockstep(config)
+    host = ls.add(LocalizerNode)
+    assert host.detail.get("resumed") == 1
+    assert host.node.loc.stamp_ns == saved_stamp
+
+
+@pytest.mark.parametrize("junk", ["{not json", '{"localizer": {"version": 99}}'])
+def test_a_corrupt_state_file_is_reported_and_the_prior_used(tmp_path: Path, junk: str) -> None:
+    state = tmp_path / "loc.json"
+    state.write_text(junk)
+    ls = Lockstep(small_config(**{"localizer.state_file": str(state)}))
+    host = ls.add(LocalizerNode)
+    assert host.detail.get("resume_failed") == 1
+    assert host.node.loc.stamp_ns is None
