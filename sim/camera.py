@@ -1,0 +1,96 @@
+"""The sim camera: config → the vision issue's CameraModel and the renderer's floor and effects.
+
+There is one renderer in the project (tileloc.render); this module only translates config
+(metres, tiles.*, camera.*, sim.camera.*) into its terms (tile units, FloorModel, Effects) and
+adds what depends on the motion: motion blur along the direction of travel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from tileloc.render import Effects, FloorModel, FloorRenderer, renderer_for
+from tileloc.runtime.config import Config
+from tileloc.vision import CameraModel
+
+# Marble vein amplitude (grey levels) of tiles.texture; "speckle" is fine dirt instead.
+_MARBLE = {"plain": 0.0, "marble": 12.0, "speckle": 0.0}
+
+
+def camera_model(config: Config) -> CameraModel:
+    """The true camera of the sim: size, scale, intrinsics/distortion and mount from camera.*."""
+    c, size_m = config.camera, config.tiles.size_m
+    kwargs: dict[str, object] = {}
+    if c.intrinsics:
+        if len(c.intrinsics) != 4:
+            raise ValueError(f"camera.intrinsics: expected [fx, fy, cx, cy], got {c.intrinsics}")
+        fx, fy, cx, cy = c.intrinsics
+        kwargs.update(fx=fx, fy=fy, cx=cx, cy=cy)
+    if c.distortion:
+        kwargs["dist"] = tuple(c.distortion)
+    return CameraModel(
+        width=c.width,
+        height=c.height,
+        px_per_tile=c.px_per_tile,
+        mount_offset_tiles=(c.mount_offset_m[0] / size_m, c.mount_offset_m[1] / size_m),
+        mount_yaw_rad=c.mount_yaw_rad,
+        **kwargs,  # type: ignore[arg-type]
+    )
+
+
+def floor_model(config: Config) -> FloorModel:
+    t = config.tiles
+    grout_tiles = t.grout_m / t.size_m
+    if not 0.0 < grout_tiles < 0.5:
+        raise ValueError(f"tiles.grout_m={t.grout_m} must be in (0, tiles.size_m/2) for the sim floor")
+    levels = (
+        {"tile_level": 175.0, "grout_level": 75.0}
+        if t.grout_dark
+        else {"tile_level": 120.0, "grout_level": 215.0}
+    )
+    return FloorModel(
+        grout_width_tiles=grout_tiles,
+        marble_amplitude=_MARBLE[t.texture],
+        stains_per_tile=t.stains,
+        dirt_per_tile=(2.0 if t.texture == "speckle" else 0.0) + 3.0 * t.stains,
+        seed=config.sim.seed,
+        **levels,
+    )
+
+
+def base_effects(config: Config) -> Effects:
+    c, s = config.camera, config.sim.camera
+    return Effects(
+        noise_sigma=c.noise_std,
+        blur_sigma_px=c.blur_px,
+        gradient=s.gradient,
+        vignetting=s.vignetting,
+        shadow_fraction=s.shadow_fraction,
+        shadow_level=s.shadow_level,
+        exposure=s.exposure,
+        jpeg_quality=s.jpeg_quality,
+    )
+
+
+class SimCamera:
+    """Renders frames from true poses (metres) with the config's floor and effects."""
+
+    def __init__(self, config: Config, rng: np.random.Generator) -> None:
+        self.size_m = config.tiles.size_m
+        self.model = camera_model(config)
+        self.floor = floor_model(config)
+        self.effects = base_effects(config)
+        self.exposure_time_s = config.sim.camera.exposure_time_s
+        self.renderer: FloorRenderer = renderer_for(self.model, self.floor)
+        self._rng = rng
+
+    def render(self, x_m: float, y_m: float, heading_rad: float, speed_m_s: float = 0.0) -> np.ndarray:
+        """HxW uint8 frame seen from the pose; `speed_m_s` (signed) sets the motion blur."""
+        fx = self.effects
+        blur_px = abs(speed_m_s) * self.exposure_time_s / self.size_m * self.model.px_per_tile
+        if blur_px > 1.0:
+            fx = replace(fx, motion_blur_px=blur_px, motion_angle_rad=0.0 if speed_m_s >= 0 else np.pi)
+        pose = (x_m / self.size_m, y_m / self.size_m, heading_rad)
+        return self.renderer.render(pose, fx, self._rng)

@@ -1,0 +1,142 @@
+"""`tileloc sim` and `tileloc eval` (entry points of the `tileloc.commands` group)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from tileloc.runtime.cli import Command
+
+
+def _sim_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--fast", action="store_true", help="lockstep: one process, simulated clock, deterministic"
+    )
+    p.add_argument(
+        "--scenario", default=None, metavar="NAME|FILE", help="preset (default, seed, harsh) or YAML file"
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="simulated seconds (sim.duration_s)"
+    )
+    p.add_argument("--seed", type=int, default=None, help="random seed (sim.seed)")
+    p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every key, truth included")
+    p.add_argument(
+        "--record-images-every",
+        type=int,
+        default=10,
+        metavar="N",
+        help="keep every Nth camera frame in the recording (1: all, 0: none; default 10, i.e. 3 fps at "
+        "30 fps: a PNG frame is ~200 kB, all frames of 600 s would be ~3.5 GB)",
+    )
+    p.add_argument(
+        "--record-image-format",
+        choices=["png", "jpeg", "raw"],
+        default="png",
+        help="png: lossless (default); jpeg: ~10x smaller, lossy; raw: no encoding cost, largest",
+    )
+    p.add_argument("--sensors", choices=["can", "direct"], default=None, help="override sim.sensors")
+    p.add_argument("--json", action="store_true", help="print the run's metrics as one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    from tileloc.sim import eval as ev
+    from tileloc.sim.run import node_set, print_progress, run_fast, run_realtime
+    from tileloc.sim.scenario import sim_config
+
+    overrides = list(args.overrides or [])
+    if args.sensors:
+        overrides.append(f"sim.sensors={args.sensors}")
+    config = sim_config(
+        args.scenario or None, args.config, overrides, duration_s=args.duration, seed=args.seed
+    )
+    names, notes = node_set(config)
+    for note in notes:
+        print(f"tileloc sim: {note}", file=sys.stderr)
+    progress = None if args.quiet else print_progress
+    rec_kwargs: dict[str, Any] = {
+        "image_every": args.record_images_every,
+        "image_format": args.record_image_format,
+    }
+    if args.fast:
+        log = ev.Log()
+        result = run_fast(
+            config, args.record, progress=progress, tap=_log_tap(log), names=names, **rec_kwargs
+        )
+        figures: dict[str, Any] = ev.metrics(log)
+        figures["real_time_factor"] = round(result.real_time_factor, 2)
+        figures["nodes"] = ",".join(result.nodes)
+    else:
+        rc = run_realtime(
+            config, args.record, progress=progress, verbose=args.verbose, names=names, **rec_kwargs
+        )
+        if rc:
+            return rc
+        if not args.record:
+            return 0
+        figures = ev.metrics(ev.load_log(args.record))
+        figures["nodes"] = ",".join(names)
+    figures["scenario"] = config.sim.scenario
+    figures["seed"] = config.sim.seed
+    print(json.dumps(figures) if args.json else ev.format_table(figures))
+    return 0
+
+
+def _log_tap(log: Any) -> Any:
+    def tap(path: str, msg: Any, _payload: bytes, _encoding: str, t_ns: int) -> None:
+        if path == "sim/truth":
+            log.truth.append(msg)
+        elif path == "state/estimate":
+            log.estimates.append(msg)
+            log.estimate_log_ns.append(t_ns)
+        elif path == "sensors/compass":
+            log.compass.append(msg)
+        elif path == "sensors/odometry":
+            log.odometry.append(msg)
+        elif path == "state/setpoint":
+            log.setpoints.append(msg)
+
+    return tap
+
+
+SIM = Command(
+    help="simulate the robot on a tiled floor (real time over Zenoh, or --fast lockstep)",
+    run=_run_sim,
+    add_arguments=_sim_args,
+    description=(
+        "Run the simulated Saturn with the real nodes (sim, can, localizer, controller). Real time: every "
+        "node its own process over Zenoh. --fast: the same handlers in one process on a simulated clock, "
+        "deterministic for a seed. Prints the accuracy figures at the end (real time: with --record)."
+    ),
+)
+
+
+def _eval_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.mcap", help="a recording with sim/truth and state/estimate")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="OUT.png", default=None, help="draw path, truth, boxes and errors")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from tileloc.sim import eval as ev
+
+    try:
+        log = ev.load_log(args.file)
+    except (OSError, ValueError) as exc:
+        print(f"tileloc eval: cannot read {args.file}: {exc}", file=sys.stderr)
+        return 2
+    if not log.truth:
+        print(f"tileloc eval: {args.file} has no sim/truth: nothing to compare against", file=sys.stderr)
+        return 2
+    figures = ev.metrics(log)
+    print(json.dumps(figures) if args.json else ev.format_table(figures))
+    if args.plot:
+        ev.plot(log, args.plot)
+    return 0
+
+
+EVAL = Command(
+    help="accuracy of a recorded sim run against ground truth", run=_run_eval, add_arguments=_eval_args
+)

@@ -1,0 +1,324 @@
+"""`tileloc eval`: accuracy of a recorded run against the simulator's ground truth.
+
+`metrics(log)` is pure (a `Log` of decoded messages in, a dict of figures out); `load_log(path)`
+reads an MCAP file into a Log. Definitions (units in the names; positions are metres on the wire,
+mm in the figures):
+- the truth at an estimate is interpolated (linearly; heading unwrapped) at its `image_stamp_ns`
+  (or its `stamp_ns` when it has none); estimates outside the truth's time span are not scored;
+- `enclosure_rate`: fraction of estimates whose union of hypothesis boxes contains the true pose,
+  heading compared modulo 2π;
+- widths: the larger side of the hull in x/y (mm), the hull's heading width (deg), over the
+  estimates that are not `lost`; errors: the point estimate against the truth, same estimates;
+- `lost_fraction`: fraction of estimates with status `lost`; `longest_lost_s` the longest run;
+- `dead_reckoning_rms_error_mm`: odometry speed integrated along the compass heading from the
+  first true pose, scored at the same instants, so it sits beside `rms_error_mm` as a baseline;
+- latency: `log_time_ns − image_stamp_ns` of each estimate (in fast mode the sim clock, ~0);
+- `tracking_rms_mm`/`tracking_max_mm`: setpoint against the truth at the setpoint's stamp, once the
+  path has run `tracking_settle_s` (path time: the drive onto the path is not scored), by
+  `tileloc.control.tracking_stats`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tileloc.control import tracking_stats
+from tileloc.runtime.keys import message_type
+from tileloc.runtime.messages import Compass, Estimate, Odometry, Setpoint, Truth, decode
+from tileloc.runtime.recording import key_path, read_mcap
+
+TWO_PI = 2.0 * math.pi
+TRACKING_SETTLE_S = 30.0
+
+METRIC_KEYS = (
+    "frames",
+    "enclosure_rate",
+    "median_width_mm",
+    "p95_width_mm",
+    "median_heading_width_deg",
+    "rms_error_mm",
+    "max_error_mm",
+    "rms_heading_error_deg",
+    "lost_fraction",
+    "longest_lost_s",
+    "dead_reckoning_rms_error_mm",
+    "latency_ms_p50",
+    "latency_ms_p99",
+    "tracking_rms_mm",
+    "tracking_max_mm",
+)
+
+
+@dataclass
+class Log:
+    """Decoded messages of one run; `estimate_log_ns[i]` is when estimate i was published."""
+
+    truth: list[Truth] = field(default_factory=list)
+    estimates: list[Estimate] = field(default_factory=list)
+    estimate_log_ns: list[int] = field(default_factory=list)
+    compass: list[Compass] = field(default_factory=list)
+    odometry: list[Odometry] = field(default_factory=list)
+    setpoints: list[Setpoint] = field(default_factory=list)
+
+
+def load_log(path: str | Path) -> Log:
+    log = Log()
+    for rec in read_mcap(path, images=False):
+        p = key_path(rec.key)
+        if p not in ("sim/truth", "state/estimate", "sensors/compass", "sensors/odometry", "state/setpoint"):
+            continue
+        msg = decode(rec.payload, message_type(p))
+        if p == "sim/truth":
+            log.truth.append(msg)
+        elif p == "state/estimate":
+            log.estimates.append(msg)
+            log.estimate_log_ns.append(rec.log_time_ns)
+        elif p == "sensors/compass":
+            log.compass.append(msg)
+        elif p == "sensors/odometry":
+            log.odometry.append(msg)
+        else:
+            log.setpoints.append(msg)
+    return log
+
+
+class TruthTrack:
+    """The true pose at any instant inside the recorded span (linear in x, y, unwrapped heading)."""
+
+    def __init__(self, truth: list[Truth]) -> None:
+        rows = sorted({t.stamp_ns: t for t in truth}.values(), key=lambda t: t.stamp_ns)
+        self.t_ns = np.array([t.stamp_ns for t in rows], dtype=np.int64)
+        self.x = np.array([t.x_m for t in rows])
+        self.y = np.array([t.y_m for t in rows])
+        self.h = np.unwrap(np.array([t.heading_rad for t in rows]))
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def covers(self, t_ns: np.ndarray) -> np.ndarray:
+        if not len(self):
+            return np.zeros(len(t_ns), dtype=bool)
+        return (t_ns >= self.t_ns[0]) & (t_ns <= self.t_ns[-1])
+
+    def at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = (t_ns - self.t_ns[0]).astype(np.float64)
+        tt = (self.t_ns - self.t_ns[0]).astype(np.float64)
+        return np.interp(t, tt, self.x), np.interp(t, tt, self.y), np.interp(t, tt, self.h)
+
+
+def heading_in(h_rad: float, lo: float, hi: float) -> bool:
+    """h ≡ some value in [lo, hi] modulo 2π."""
+    if hi - lo >= TWO_PI:
+        return True
+    k = math.ceil((lo - h_rad) / TWO_PI)
+    return h_rad + k * TWO_PI <= hi
+
+
+def encloses(est: Estimate, x_m: float, y_m: float, h_rad: float) -> bool:
+    for hyp in est.hypotheses:
+        (xl, xh), (yl, yh), (hl, hh) = hyp.box
+        if xl <= x_m <= xh and yl <= y_m <= yh and heading_in(h_rad, hl, hh):
+            return True
+    return False
+
+
+def wrap_pi(a: np.ndarray) -> np.ndarray:
+    return (a + math.pi) % TWO_PI - math.pi
+
+
+def dead_reckoning(
+    odometry: list[Odometry], compass: list[Compass], x0_m: float, y0_m: float, t0_ns: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t_ns, x_m, y_m): odometry speed along the latest compass heading, from (x0, y0) at t0."""
+    odo = sorted(odometry, key=lambda o: o.stamp_ns)
+    comp = sorted(compass, key=lambda c: c.stamp_ns)
+    ts, xs, ys = [t0_ns], [x0_m], [y0_m]
+    x, y, t_prev = x0_m, y0_m, t0_ns
+    ci = -1
+    for o in odo:
+        if o.stamp_ns <= t_prev:
+            continue
+        while ci + 1 < len(comp) and comp[ci + 1].stamp_ns <= o.stamp_ns:
+            ci += 1
+        if ci < 0:
+            t_prev = o.stamp_ns
+            continue
+        dt = (o.stamp_ns - t_prev) / 1e9
+        h = comp[ci].heading_rad
+        x += o.speed_m_s * math.cos(h) * dt
+        y += o.speed_m_s * math.sin(h) * dt
+        t_prev = o.stamp_ns
+        ts.append(o.stamp_ns)
+        xs.append(x)
+        ys.append(y)
+    return np.array(ts, dtype=np.int64), np.array(xs), np.array(ys)
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def _rms(values: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(values**2))) if len(values) else None
+
+
+def _max(values: np.ndarray) -> float | None:
+    return float(np.max(values)) if len(values) else None
+
+
+def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str, Any]:
+    """The figures of one run (module docstring); None where a figure has no data."""
+    track = TruthTrack(log.truth)
+    out: dict[str, Any] = dict.fromkeys(METRIC_KEYS)
+    ests = log.estimates
+    stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in ests], dtype=np.int64)
+    scored = track.covers(stamps) if len(ests) else np.zeros(0, dtype=bool)
+    idx = np.flatnonzero(scored)
+    out["frames"] = int(len(idx))
+    if len(idx):
+        tx, ty, th = track.at(stamps[idx])
+        sel = [ests[i] for i in idx]
+        enclosed = np.array([encloses(e, x, y, h) for e, x, y, h in zip(sel, tx, ty, th, strict=True)])
+        lost = np.array([e.status == "lost" for e in sel])
+        ok = ~lost
+        widths = np.array([max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) for e in sel]) * 1e3
+        hwidths = np.degrees(np.array([e.hull[2][1] - e.hull[2][0] for e in sel]))
+        err = np.hypot(np.array([e.x_m for e in sel]) - tx, np.array([e.y_m for e in sel]) - ty) * 1e3
+        herr = np.degrees(np.abs(wrap_pi(np.array([e.heading_rad for e in sel]) - th)))
+        out["enclosure_rate"] = float(enclosed.mean())
+        out["median_width_mm"] = _pct(widths[ok], 50)
+        out["p95_width_mm"] = _pct(widths[ok], 95)
+        out["median_heading_width_deg"] = _pct(hwidths[ok], 50)
+        out["rms_error_mm"] = _rms(err[ok])
+        out["max_error_mm"] = _max(err[ok])
+        out["rms_heading_error_deg"] = _rms(herr[ok])
+        out["lost_fraction"] = float(lost.mean())
+        out["longest_lost_s"] = _longest_run_s(stamps[idx], lost)
+        if log.estimate_log_ns:
+            lat = (np.array(log.estimate_log_ns, dtype=np.int64)[idx] - stamps[idx]) / 1e6
+            out["latency_ms_p50"] = _pct(lat, 50)
+            out["latency_ms_p99"] = _pct(lat, 99)
+        if log.odometry and log.compass:
+            t0 = int(track.t_ns[0])
+            dt_ns, dx, dy = dead_reckoning(
+                log.odometry, log.compass, float(track.x[0]), float(track.y[0]), t0
+            )
+            rel = (stamps[idx] - t0).astype(np.float64)
+            drx = np.interp(rel, (dt_ns - t0).astype(np.float64), dx)
+            dry = np.interp(rel, (dt_ns - t0).astype(np.float64), dy)
+            out["dead_reckoning_rms_error_mm"] = _rms(np.hypot(drx - tx, dry - ty) * 1e3)
+    tracking = tracking_stats(log.setpoints, sorted(log.truth, key=lambda t: t.stamp_ns), tracking_settle_s)
+    if tracking is not None:
+        out["tracking_rms_mm"] = tracking.rms_mm
+        out["tracking_max_mm"] = tracking.max_mm
+    return out
+
+
+def _longest_run_s(stamps_ns: np.ndarray, flags: np.ndarray) -> float:
+    """Longest time span of consecutive flagged samples (first flagged to first unflagged after)."""
+    best = 0.0
+    start: int | None = None
+    for t, f in zip(stamps_ns.tolist(), flags.tolist(), strict=True):
+        if f and start is None:
+            start = t
+        elif not f and start is not None:
+            best = max(best, (t - start) / 1e9)
+            start = None
+    if start is not None:
+        best = max(best, (int(stamps_ns[-1]) - start) / 1e9)
+    return best
+
+
+def format_table(figures: dict[str, Any]) -> str:
+    lines = []
+    for k in METRIC_KEYS:
+        v = figures.get(k)
+        text = "—" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        lines.append(f"{k:<30} {text}")
+    for k, v in figures.items():
+        if k not in METRIC_KEYS:
+            lines.append(f"{k:<30} {v}")
+    return "\n".join(lines)
+
+
+# -- plot ---------------------------------------------------------------------------------------
+def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)) -> None:
+    """Path (truth, estimates, boxes) above, position error / width / dead reckoning over time below.
+
+    Drawn with OpenCV (no plotting library is a dependency of the project).
+    """
+    import cv2
+
+    w, h = size_px
+    img = np.full((h, w, 3), 255, np.uint8)
+    track = TruthTrack(log.truth)
+    top_h = int(h * 0.6)
+    if len(track):
+        xs = [track.x] + [np.array([e.x_m for e in log.estimates])]
+        ys = [track.y] + [np.array([e.y_m for e in log.estimates])]
+        allx, ally = np.concatenate(xs), np.concatenate(ys)
+        x0, x1, y0, y1 = allx.min(), allx.max(), ally.min(), ally.max()
+        span = max(x1 - x0, y1 - y0, 1e-3) * 1.1
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        s = min(w - 40, top_h - 40) / span
+
+        def px(x: float, y: float) -> tuple[int, int]:
+            return int(round(w / 2 + (x - cx) * s)), int(round(top_h / 2 - (y - cy) * s))
+
+        for e in log.estimates[:: max(1, len(log.estimates) // 400)]:
+            for hyp in e.hypotheses:
+                (xl, xh), (yl, yh), _ = hyp.box
+                cv2.rectangle(img, px(xl, yh), px(xh, yl), (200, 200, 255), 1)
+        pts = np.array([px(x, y) for x, y in zip(track.x, track.y, strict=True)], np.int32)
+        cv2.polylines(img, [pts], False, (0, 0, 0), 1, cv2.LINE_AA)
+        for e in log.estimates[:: max(1, len(log.estimates) // 2000)]:
+            cv2.circle(img, px(e.x_m, e.y_m), 1, (0, 0, 255) if e.status == "lost" else (255, 0, 0), -1)
+        cv2.putText(
+            img,
+            "truth (black), estimates (blue; red: lost), boxes (pink)",
+            (10, 20),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    if len(track) and log.estimates:
+        stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in log.estimates], dtype=np.int64)
+        cov = track.covers(stamps)
+        if cov.any():
+            tx, ty, _ = track.at(stamps[cov])
+            sel = [e for e, c in zip(log.estimates, cov, strict=True) if c]
+            err = np.hypot(np.array([e.x_m for e in sel]) - tx, np.array([e.y_m for e in sel]) - ty) * 1e3
+            wid = np.array([max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) for e in sel]) * 1e3
+            t_s = (stamps[cov] - stamps[cov][0]) / 1e9
+            y_top, y_bot = top_h + 30, h - 30
+            vmax = max(float(np.percentile(np.concatenate([err, wid]), 99)), 1e-3) * 1.2
+            tmax = max(float(t_s[-1]), 1e-3)
+
+            def series(vals: np.ndarray, colour: tuple[int, int, int]) -> None:
+                p = np.stack(
+                    [20 + t_s / tmax * (w - 40), y_bot - np.clip(vals / vmax, 0, 1) * (y_bot - y_top)], axis=1
+                ).astype(np.int32)
+                cv2.polylines(img, [p], False, colour, 1, cv2.LINE_AA)
+
+            cv2.rectangle(img, (20, y_top), (w - 20, y_bot), (180, 180, 180), 1)
+            series(wid, (0, 160, 0))
+            series(err, (255, 0, 0))
+            cv2.putText(
+                img,
+                f"error (blue), hull width (green), mm; full scale {vmax:.3g} mm, {tmax:.0f} s",
+                (20, y_top - 8),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5,
+                (0, 0, 0),
+                1,
+                cv2.LINE_AA,
+            )
+    if not cv2.imwrite(str(out_path), img):
+        raise OSError(f"could not write {out_path}")

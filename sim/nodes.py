@@ -1,0 +1,254 @@
+"""Sim nodes: `sim` (world + camera + Saturn CAN emulator) and `drive` (scripted Lissajous).
+
+Node `sim` replaces the hardware below the drivers. It publishes `camera/image` (rendered from
+the true pose), `sim/truth`, and, with `sim.sensors: direct`, `sensors/compass` and
+`sensors/odometry` itself. With `sim.sensors: can` (the default, and the acceptance path) the
+sensors come from the real CAN driver node `can`, which talks to the Saturn CAN emulator held here:
+the emulator is fed the true wheel speeds and heading, and hands back the wheel commands the driver
+sent, which drive the world.
+
+Event-driven, not ticked: every output has an exact due time on a fixed cadence (camera at
+camera.fps, compass/odometry at their rates, truth at sim.truth_hz and at every camera frame),
+the world is integrated to that instant, and the message is stamped with it. In lockstep the
+executor wakes the node at exactly those instants (`attach_lockstep`), so sim time latency is
+zero and a run is deterministic; in real time `background()` sleeps until each due time on the
+wall clock. The truth is also published at every frame's stamp, so evaluation needs no
+interpolation for the estimates of that frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Callable
+from typing import Any
+
+from tileloc.runtime.config import Config
+from tileloc.runtime.messages import Image, ImageHeader, WheelCommand
+from tileloc.runtime.node import Context, Input, Node
+from tileloc.sim.camera import SimCamera
+from tileloc.sim.world import NS, World
+
+# Event kinds, in the order they run when due at the same instant.
+TRUTH, COMPASS, ODOMETRY, CAN, CAMERA = range(5)
+
+
+class Cadence:
+    """Due times t0 + round(k·period), k = 1, 2, ...: exact on average, no drift from rounding."""
+
+    def __init__(self, t0_ns: int, rate_hz: float) -> None:
+        self.t0_ns = t0_ns
+        self.period_ns = NS / rate_hz
+        self.k = 1
+
+    @property
+    def due_ns(self) -> int:
+        return self.t0_ns + int(round(self.k * self.period_ns))
+
+    def advance(self) -> None:
+        self.k += 1
+
+
+class SimNode(Node):
+    name = "sim"
+    inputs = {"cmd/wheels": Input("on_wheels", latest=False, depth=8)}
+    outputs = ("camera/image", "sim/truth", "sensors/compass", "sensors/odometry")
+    tick_hz = None
+
+    def __init__(self, config: Config, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        self.mode = config.sim.sensors
+        self.world: World | None = None
+        self.camera: SimCamera | None = None
+        self.emulator: Any = None
+        self._cadences: dict[int, Cadence] = {}
+        self._emit: dict[int, Callable[[], None]] = {}
+        self.frames = 0
+        self._last_truth_ns = -1
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        t0 = self.ctx.now_ns()
+        cfg = self.config
+        self.world = World(cfg, start_ns=t0)
+        self.camera = SimCamera(cfg, self.world.rngs["camera"])
+        self._cadences = {TRUTH: Cadence(t0, cfg.sim.truth_hz), CAMERA: Cadence(t0, cfg.camera.fps)}
+        self._emit = {TRUTH: self._truth, CAMERA: self._frame}
+        if self.mode == "direct":
+            self._cadences[COMPASS] = Cadence(t0, cfg.compass.rate_hz)
+            self._cadences[ODOMETRY] = Cadence(t0, cfg.odometry.rate_hz)
+            self._emit[COMPASS] = self._compass
+            self._emit[ODOMETRY] = self._odometry
+        else:
+            self.emulator = make_emulator(cfg)
+            self._cadences[CAN] = Cadence(t0, emulator_rate_hz(cfg))
+            self._emit[CAN] = self._can
+        self._truth()
+        self.ctx.set_detail("sensors", self.mode)
+
+    def stop(self) -> None:
+        if self.emulator is not None:
+            close = getattr(self.emulator, "shutdown", None) or getattr(self.emulator, "close", None)
+            if close is not None:
+                close()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def on_wheels(self, msg: WheelCommand) -> None:
+        """Direct mode only: the command acts from now on (in CAN mode it comes over the bus)."""
+        if self.mode != "direct":
+            self.ctx.count("wheels_ignored_can_mode")
+            return
+        assert self.world is not None
+        self.world.step_to(self.ctx.now_ns())
+        self.world.command(msg.left_m_s, msg.right_m_s)
+
+    # -- events ---------------------------------------------------------------------------------
+    def next_event_ns(self) -> int:
+        return min(c.due_ns for c in self._cadences.values())
+
+    def advance(self, now_ns: int) -> int:
+        """Run every event due at or before `now_ns`, in time order; returns how many ran."""
+        assert self.world is not None
+        n = 0
+        while True:
+            kind, cad = min(self._cadences.items(), key=lambda kc: (kc[1].due_ns, kc[0]))
+            t = cad.due_ns
+            if t > now_ns:
+                break
+            self.world.step_to(t)
+            self._emit[kind]()
+            cad.advance()
+            n += 1
+        self.world.step_to(now_ns)
+        return n
+
+    async def background(self) -> None:
+        """Real time: sleep until each due time on the runtime clock, then run what is due."""
+        while True:
+            delay_s = (self.next_event_ns() - self.ctx.now_ns()) / NS
+            if delay_s > 0:
+                await asyncio.sleep(delay_s)
+            try:
+                self.advance(self.ctx.now_ns())
+            except Exception as exc:  # keep the world running; the count shows the problem
+                self.ctx.count("event_error")
+                self.ctx.log.warning("event", f"sim: event failed: {exc!r}")
+
+    # -- outputs --------------------------------------------------------------------------------
+    def _truth(self) -> None:
+        assert self.world is not None
+        if self.world.t_ns == self._last_truth_ns:
+            return
+        self._last_truth_ns = self.world.t_ns
+        self.ctx.publish("sim/truth", self.world.truth())
+
+    def _compass(self) -> None:
+        assert self.world is not None
+        self.ctx.publish("sensors/compass", self.world.compass_message())
+
+    def _odometry(self) -> None:
+        assert self.world is not None
+        self.ctx.publish("sensors/odometry", self.world.odometry_message())
+
+    def _can(self) -> None:
+        assert self.world is not None and self.emulator is not None
+        r = self.world.robot
+        feed_emulator(self.emulator, self.world)
+        cmd = emulator_command(self.emulator)
+        if cmd is not None:
+            r.command(*cmd)
+
+    def _frame(self) -> None:
+        assert self.world is not None and self.camera is not None
+        self._truth()
+        p, r = self.world.robot.pose, self.world.robot
+        pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, r.speed_m_s)
+        header = ImageHeader(
+            stamp_ns=self.world.t_ns,
+            width=pixels.shape[1],
+            height=pixels.shape[0],
+            exposure=self.config.sim.camera.exposure,
+        )
+        self.frames += 1
+        self.ctx.publish("camera/image", Image(header, pixels))
+
+
+def attach_lockstep(lockstep: Any, host: Any) -> None:
+    """Wake a SimNode (hosted by `host` on `lockstep`) at exactly its due times."""
+    node: SimNode = host.node
+
+    def fire() -> None:
+        node.advance(lockstep.now_ns)
+        lockstep.at(node.next_event_ns(), fire)
+
+    lockstep.at(node.next_event_ns(), fire)
+
+
+# -- the CAN emulator seam (sim/can_emulator.py, by the CAN engineer) ---------------------------
+def make_emulator(config: Config) -> Any:
+    from tileloc.sim.can_emulator import SaturnEmulator  # type: ignore[import-not-found]
+
+    return SaturnEmulator(config)
+
+
+def emulator_rate_hz(config: Config) -> float:
+    return max(config.can.rate_hz, config.compass.rate_hz, config.odometry.rate_hz)
+
+
+def feed_emulator(emulator: Any, world: World) -> None:
+    r = world.robot
+    emulator.set_truth(
+        t_ns=world.t_ns,
+        wheel_left_m_s=r.wheel_left_m_s,
+        wheel_right_m_s=r.wheel_right_m_s,
+        heading_rad=r.pose.heading_rad,
+        turn_rate_rad_s=r.turn_rate_rad_s,
+    )
+    emulator.poll(world.t_ns)
+
+
+def emulator_command(emulator: Any) -> tuple[float, float] | None:
+    return emulator.wheel_command()
+
+
+# -- scripted drive -------------------------------------------------------------------------------
+class ScriptedDrive(Node):
+    """Open-loop Lissajous: the path's feed-forward speed and turn rate as wheel speeds.
+
+    A stand-in for the controller (no feedback: it never reads an estimate, let alone the truth),
+    so the robot traces the controller.* Lissajous moved to start at robot.initial_pose and bent by
+    slip. Used when the controller is not installed or `sim.drive: scripted`.
+    """
+
+    name = "drive"
+    outputs = ("cmd/wheels",)
+    tick_hz = 20.0
+
+    def __init__(self, config: Config, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        from tileloc.control import Lissajous
+
+        c = config.controller
+        self.path = Lissajous(
+            centre_m=c.centre_m, amplitude_m=c.amplitude_m, omega_rad_s=c.omega_rad_s, phase_rad=c.phase_rad
+        )
+        self.half_track_m = 0.5 * config.robot.track_width_eff_m
+        self.max_m_s = config.robot.max_wheel_speed_m_s
+        self.t0_ns = 0
+
+    def start(self) -> None:
+        self.t0_ns = self.ctx.now_ns()
+
+    def wheels_at(self, t_s: float) -> tuple[float, float]:
+        p = self.path.at(t_s)
+        left = p.speed_m_s - p.turn_rate_rad_s * self.half_track_m
+        right = p.speed_m_s + p.turn_rate_rad_s * self.half_track_m
+        scale = max(abs(left), abs(right)) / self.max_m_s
+        if scale > 1.0 and math.isfinite(scale):
+            left, right = left / scale, right / scale
+        return left, right
+
+    def tick(self) -> None:
+        now = self.ctx.now_ns()
+        left, right = self.wheels_at((now - self.t0_ns) / NS)
+        self.ctx.publish("cmd/wheels", WheelCommand(stamp_ns=now, left_m_s=left, right_m_s=right))

@@ -1,0 +1,249 @@
+"""Running a simulation: fast (lockstep, one process) and real time (one process per node).
+
+Both run the same node set (`node_set`): `sim`, the CAN driver `can` (with `sim.sensors: can`),
+the `localizer` and the `controller` (or the scripted `drive` stand-in). Nodes are resolved by
+their registered names, exactly as `tileloc up` does, so the sim uses whatever is installed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tileloc.runtime.config import Config
+from tileloc.runtime.keys import key
+from tileloc.runtime.lockstep import Lockstep
+from tileloc.runtime.messages import IMAGE, JSON
+from tileloc.runtime.node import Node, resolve_node
+from tileloc.runtime.recording import McapWriter, key_path
+from tileloc.sim.nodes import NS, SimNode, attach_lockstep
+
+log = logging.getLogger("tileloc.sim")
+
+Progress = Callable[[float, float, float], None]  # (sim_s, duration_s, wall_s)
+
+
+def _registered(name: str) -> bool:
+    try:
+        resolve_node(name)
+    except LookupError:
+        return False
+    return True
+
+
+def node_set(config: Config) -> tuple[list[str], list[str]]:
+    """(node names to run, notes on what was left out and why)."""
+    notes: list[str] = []
+    names = ["sim"]
+    if config.sim.sensors == "can":
+        names.append("can")
+    if _registered("localizer"):
+        names.append("localizer")
+    else:
+        notes.append("no `localizer` node installed: running without a localizer")
+    drive = config.sim.drive
+    if drive == "auto":
+        drive = "controller" if _registered("localizer") and _registered("controller") else "scripted"
+        if drive == "scripted":
+            notes.append("sim.drive=auto: scripted Lissajous drive (the controller needs a localizer)")
+    names.append("controller" if drive == "controller" else "drive")
+    return names, notes
+
+
+@dataclass
+class FastResult:
+    sim_s: float
+    wall_s: float
+    nodes: list[str]
+    notes: list[str]
+    frames: int
+    messages: int
+    health: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def build_lockstep(config: Config, names: list[Any]) -> tuple[Lockstep, dict[str, Any]]:
+    """A Lockstep with the nodes (registered names or Node classes) added, the sim node woken at its exact event times."""
+    ls = Lockstep(config)
+    hosts: dict[str, Any] = {}
+    for spec in names:
+        cls: type[Node] = spec if isinstance(spec, type) else resolve_node(spec)
+        name = spec if isinstance(spec, str) else cls.name
+        host = ls.add(cls, name=name)
+        hosts[name] = host
+        if isinstance(host.node, SimNode):
+            attach_lockstep(ls, host)
+    return ls, hosts
+
+
+def run_fast(
+    config: Config,
+    record: str | Path | None = None,
+    *,
+    image_every: int = 1,
+    image_format: str = "png",
+    progress: Progress | None = None,
+    progress_every_s: float = 10.0,
+    tap: Callable[[str, Any, bytes, str, int], None] | None = None,
+    names: list[Any] | None = None,
+) -> FastResult:
+    """Run `sim.duration_s` of simulated time in one process, deterministically for `sim.seed`."""
+    notes: list[str] = []
+    if names is None:
+        names, notes = node_set(config)
+    ls, hosts = build_lockstep(config, names)
+    writer = None
+    if record:
+        writer = McapWriter(
+            record,
+            image_every=image_every,
+            image_format=image_format,  # type: ignore[arg-type]
+            metadata={"mode": "fast", "nodes": ",".join(map(str, names)), "seed": str(config.sim.seed)},
+        )
+        w = writer
+        ls.tap(lambda path, _msg, payload, encoding, t_ns: w.write(path, payload, encoding, t_ns))
+    if tap is not None:
+        ls.tap(tap)
+    counted = [0]
+    ls.tap(lambda *_: counted.__setitem__(0, counted[0] + 1))
+    duration_s = config.sim.duration_s
+    wall0 = time.perf_counter()
+    try:
+        t = 0.0
+        while t < duration_s:
+            step = min(progress_every_s, duration_s - t)
+            ls.run_for(step)
+            t += step
+            if progress is not None:
+                progress(t, duration_s, time.perf_counter() - wall0)
+    finally:
+        ls.stop()
+        if writer is not None:
+            writer.close()
+    wall = time.perf_counter() - wall0
+    sim_node = hosts["sim"].node
+    return FastResult(
+        sim_s=duration_s,
+        wall_s=wall,
+        nodes=[n if isinstance(n, str) else n.name for n in names],
+        notes=notes,
+        frames=sim_node.frames,
+        messages=counted[0],
+        health={n: h.health() for n, h in hosts.items()},
+    )
+
+
+# -- real time ----------------------------------------------------------------------------------
+class ZenohRecorder:
+    """Record every key of the robot from a Zenoh session into MCAP, on a writer thread.
+
+    Zenoh callbacks only enqueue (payload, receive time); the thread does the PNG encoding, so a
+    slow disk never stalls Zenoh. Log time is the receive time on the wall clock.
+    """
+
+    def __init__(self, bus: Any, robot_id: str, path: str | Path, **writer_kwargs: Any) -> None:
+        self.writer = McapWriter(path, metadata={"mode": "realtime"}, **writer_kwargs)
+        self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=4096)
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        self._thread.start()
+        bus.subscribe(key(robot_id, "**"), self._on_sample)
+
+    def _on_sample(self, full_key: str, payload: bytes) -> None:
+        try:
+            self._queue.put_nowait((full_key, payload, time.time_ns()))
+        except queue.Full:
+            self.dropped += 1
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            full_key, payload, t_ns = item
+            path = key_path(full_key)
+            encoding = IMAGE if path == "camera/image" else JSON
+            try:
+                self.writer.write(path, payload, encoding, t_ns)
+            except Exception as exc:  # a malformed image must not end the recording
+                log.warning("recorder: %s: %s", path, exc)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=30)
+        self.writer.close()
+
+
+def run_realtime(
+    config: Config,
+    record: str | Path | None = None,
+    *,
+    image_every: int = 1,
+    image_format: str = "png",
+    progress: Progress | None = None,
+    verbose: int = 0,
+    names: list[str] | None = None,
+) -> int:
+    """Every node its own process under the Supervisor (which hosts the router), for duration_s."""
+    from tileloc.runtime.supervisor import Supervisor
+    from tileloc.runtime.zenoh_session import ZenohBus, open_session
+
+    notes: list[str] = []
+    if names is None:
+        names, notes = node_set(config)
+    for note in notes:
+        print(f"tileloc sim: {note}", file=sys.stderr)
+
+    async def main() -> int:
+        sup = Supervisor(config, names, verbose=verbose)
+        sup_task = asyncio.create_task(sup.run())
+        recorder = None
+        bus = None
+        try:
+            if record:
+                session = await asyncio.to_thread(open_session, config.zenoh, "client", 30.0)
+                bus = ZenohBus(session)
+                recorder = ZenohRecorder(
+                    bus, config.robot.id, record, image_every=image_every, image_format=image_format
+                )
+            t0 = time.monotonic()
+            duration_s = config.sim.duration_s
+            while (elapsed := time.monotonic() - t0) < duration_s:
+                if sup_task.done():
+                    return sup_task.result() or 1
+                await asyncio.sleep(min(1.0, duration_s - elapsed))
+                if progress is not None:
+                    progress(min(time.monotonic() - t0, duration_s), duration_s, time.monotonic() - t0)
+        finally:
+            if recorder is not None:
+                recorder.close()
+            if bus is not None:
+                bus.close()
+            sup.request_stop()
+            await sup_task
+        return 0
+
+    return asyncio.run(main())
+
+
+def print_progress(sim_s: float, duration_s: float, wall_s: float) -> None:
+    rtf = sim_s / wall_s if wall_s > 0 else float("inf")
+    print(
+        f"\rsim {sim_s:7.1f} / {duration_s:.0f} s   ×{rtf:5.1f} real time",
+        end="",
+        file=sys.stderr,
+        flush=True,
+    )
+    if sim_s >= duration_s:
+        print(file=sys.stderr)
+
+
+__all__ = ["NS", "FastResult", "node_set", "run_fast", "run_realtime", "build_lockstep", "print_progress"]

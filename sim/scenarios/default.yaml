@@ -1,0 +1,26 @@
+# The default sim: Saturn on 0.166 m tiles, 640x480 at 30 fps, moderate noise.
+tiles:
+  size_m: 0.166
+  grout_m: 0.004
+  texture: marble
+  stains: 0.0
+camera:
+  width: 640
+  height: 480
+  fps: 30.0
+  px_per_tile: 160.0
+  noise_std: 3.0
+  blur_px: 0.7
+compass:
+  rate_hz: 50.0
+  noise_std_rad: 0.002
+  bias_rad: 0.0
+odometry:
+  rate_hz: 50.0
+  noise_std_m_s: 0.005
+  slip: 0.02
+  quantum_m_s: 0.001
+sim:
+  scenario: default
+  camera:
+    exposure_time_s: 0.002

@@ -1,0 +1,223 @@
+"""The simulated world: Saturn's drive train and kinematics, its sensors, and the ground truth.
+
+Pure stepping logic, no clock and no bus: the sim node (sim/nodes.py) advances it to the
+runtime's time and publishes what it produces. Every random draw comes from a per-component
+stream spawned from one seed, so a run is reproducible bit for bit and adding draws to one
+component (say the camera) does not change another's noise (the odometry).
+
+Why the drive train is not ideal: a localizer that trusts the odometry as exact must fail here.
+- Motor lag: the wheel surface speed follows the command through a first-order lag of
+  `sim.motor_tau_s` and an acceleration limit, and saturates at `robot.max_wheel_speed_m_s`.
+- Slip: the ground moves at wheel speed × (1 − s), s wandering in [0, `odometry.slip`] per side
+  (a squashed Ornstein–Uhlenbeck process with time scale `sim.slip_tau_s`). The encoders see the
+  wheel, not the ground.
+- Skid steer: the body turns at (g_right − g_left) / `robot.track_width_eff_m`, wider than the
+  geometric track, plus a small yaw disturbance the wheels never see.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tileloc.runtime.config import Config
+from tileloc.runtime.messages import Compass, Odometry, Truth
+
+NS = 1_000_000_000
+
+
+def wrap_pi(angle_rad: float) -> float:
+    """Angle in [−π, π)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def streams(seed: int, names: tuple[str, ...]) -> dict[str, np.random.Generator]:
+    """Independent generators per component, stable under adding a component at the end."""
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {name: np.random.default_rng(child) for name, child in zip(names, children, strict=True)}
+
+
+STREAMS = ("drive", "compass", "odometry", "camera")
+
+
+@dataclass
+class Pose:
+    x_m: float
+    y_m: float
+    heading_rad: float  # continuous (not wrapped): integrating it stays smooth
+
+
+def arc_step(pose: Pose, speed_m_s: float, turn_rate_rad_s: float, dt_s: float) -> Pose:
+    """Exact unicycle motion at constant (speed, turn rate) over dt: an arc, or a line."""
+    th = pose.heading_rad
+    dth = turn_rate_rad_s * dt_s
+    if abs(dth) < 1e-9:
+        # Second-order midpoint is exact to rounding for so small a turn.
+        mid = th + 0.5 * dth
+        dx = speed_m_s * dt_s * math.cos(mid)
+        dy = speed_m_s * dt_s * math.sin(mid)
+    else:
+        r = speed_m_s / turn_rate_rad_s
+        dx = r * (math.sin(th + dth) - math.sin(th))
+        dy = -r * (math.cos(th + dth) - math.cos(th))
+    return Pose(pose.x_m + dx, pose.y_m + dy, th + dth)
+
+
+class Saturn:
+    """The 4-wheel skid-steer robot: wheel speeds per side (both wheels of a side move together)."""
+
+    def __init__(self, config: Config, rng: np.random.Generator) -> None:
+        r, s = config.robot, config.sim
+        self._rng = rng
+        self.max_speed_m_s = r.max_wheel_speed_m_s
+        self.track_eff_m = r.track_width_eff_m
+        self.tau_s = s.motor_tau_s
+        self.max_accel_m_s2 = s.max_wheel_accel_m_s2
+        self.slip_max = config.odometry.slip
+        self.slip_tau_s = s.slip_tau_s
+        self.yaw_dist_std = s.yaw_disturbance_rad_s
+        x, y, h = r.initial_pose
+        self.pose = Pose(float(x), float(y), float(h))
+        self.cmd_left_m_s = 0.0
+        self.cmd_right_m_s = 0.0
+        self.wheel_left_m_s = 0.0  # wheel surface speed (what an encoder measures)
+        self.wheel_right_m_s = 0.0
+        self._slip_z = [0.0, 0.0]  # OU states behind the per-side slip
+        self._yaw_dist = 0.0
+        self.speed_m_s = 0.0  # ground truth body speed and turn rate over the last step
+        self.turn_rate_rad_s = 0.0
+
+    def command(self, left_m_s: float, right_m_s: float) -> None:
+        lim = self.max_speed_m_s
+        self.cmd_left_m_s = min(max(float(left_m_s), -lim), lim)
+        self.cmd_right_m_s = min(max(float(right_m_s), -lim), lim)
+
+    def slip(self) -> tuple[float, float]:
+        """Current slip fraction per side, in [0, slip_max]."""
+        return tuple(self.slip_max / (1.0 + math.exp(-z)) for z in self._slip_z)  # type: ignore[return-value]
+
+    def _wheel(self, v: float, cmd: float, dt_s: float) -> float:
+        target = v + (cmd - v) * (1.0 - math.exp(-dt_s / self.tau_s)) if self.tau_s > 0 else cmd
+        dv_max = self.max_accel_m_s2 * dt_s
+        return v + min(max(target - v, -dv_max), dv_max)
+
+    def step(self, dt_s: float) -> None:
+        if dt_s <= 0:
+            return
+        self.wheel_left_m_s = self._wheel(self.wheel_left_m_s, self.cmd_left_m_s, dt_s)
+        self.wheel_right_m_s = self._wheel(self.wheel_right_m_s, self.cmd_right_m_s, dt_s)
+        # Ornstein–Uhlenbeck, exact discretisation, unit stationary variance.
+        a = math.exp(-dt_s / self.slip_tau_s)
+        b = math.sqrt(1.0 - a * a)
+        n = self._rng.standard_normal(3).tolist()
+        self._slip_z = [a * self._slip_z[0] + b * n[0], a * self._slip_z[1] + b * n[1]]
+        self._yaw_dist = a * self._yaw_dist + b * self.yaw_dist_std * n[2]
+        s_left, s_right = self.slip()
+        g_left = self.wheel_left_m_s * (1.0 - s_left)
+        g_right = self.wheel_right_m_s * (1.0 - s_right)
+        self.speed_m_s = 0.5 * (g_left + g_right)
+        self.turn_rate_rad_s = (g_right - g_left) / self.track_eff_m + self._yaw_dist
+        self.pose = arc_step(self.pose, self.speed_m_s, self.turn_rate_rad_s, dt_s)
+
+
+class CompassModel:
+    """SBG-like heading: true heading + constant bias + white noise, at `compass.rate_hz`."""
+
+    def __init__(self, config: Config, rng: np.random.Generator) -> None:
+        c = config.compass
+        self._rng = rng
+        self.noise_std_rad = c.noise_std_rad
+        self.bias_rad = c.bias_rad
+        self.bound_rad = c.bound_rad
+        self.period_ns = int(round(NS / c.rate_hz))
+
+    def measure(self, heading_rad: float, rate_rad_s: float) -> tuple[float, float]:
+        """(measured heading wrapped to [−π, π), measured rate)."""
+        n = self._rng.standard_normal(2).tolist()
+        heading = wrap_pi(heading_rad + self.bias_rad + self.noise_std_rad * float(n[0]))
+        return heading, rate_rad_s + 10.0 * self.noise_std_rad * float(n[1])
+
+    def message(self, stamp_ns: int, heading_rad: float, rate_rad_s: float) -> Compass:
+        h, r = self.measure(heading_rad, rate_rad_s)
+        return Compass(stamp_ns=stamp_ns, heading_rad=h, rate_rad_s=r, accuracy_rad=self.bound_rad)
+
+
+class OdometryModel:
+    """Encoder wheel speeds: the wheel's (not the ground's) speed + noise, quantised."""
+
+    def __init__(self, config: Config, rng: np.random.Generator) -> None:
+        o = config.odometry
+        self._rng = rng
+        self.noise_std_m_s = o.noise_std_m_s
+        self.quantum_m_s = o.quantum_m_s
+        self.track_eff_m = config.robot.track_width_eff_m
+        self.period_ns = int(round(NS / o.rate_hz))
+
+    def _q(self, v: float) -> float:
+        q = self.quantum_m_s
+        return round(v / q) * q if q > 0 else v
+
+    def measure(self, wheel_left_m_s: float, wheel_right_m_s: float) -> tuple[float, float]:
+        n = self._rng.standard_normal(2).tolist()
+        left = self._q(wheel_left_m_s + self.noise_std_m_s * float(n[0]))
+        right = self._q(wheel_right_m_s + self.noise_std_m_s * float(n[1]))
+        return left, right
+
+    def message(self, stamp_ns: int, wheel_left_m_s: float, wheel_right_m_s: float) -> Odometry:
+        left, right = self.measure(wheel_left_m_s, wheel_right_m_s)
+        return odometry_message(stamp_ns, left, right, self.track_eff_m)
+
+
+def odometry_message(stamp_ns: int, left_m_s: float, right_m_s: float, track_eff_m: float) -> Odometry:
+    """The unicycle inputs of measured side speeds: u1 = mean, u2 = difference / effective track."""
+    return Odometry(
+        stamp_ns=stamp_ns,
+        v_left_m_s=left_m_s,
+        v_right_m_s=right_m_s,
+        speed_m_s=0.5 * (left_m_s + right_m_s),
+        turn_rate_rad_s=(right_m_s - left_m_s) / track_eff_m,
+    )
+
+
+class World:
+    """Robot + sensor models on one time line (ns since the start of the run)."""
+
+    def __init__(self, config: Config, seed: int | None = None, start_ns: int = 0) -> None:
+        self.config = config
+        self.rngs = streams(config.sim.seed if seed is None else seed, STREAMS)
+        self.robot = Saturn(config, self.rngs["drive"])
+        self.compass = CompassModel(config, self.rngs["compass"])
+        self.odometry = OdometryModel(config, self.rngs["odometry"])
+        self.t_ns = start_ns
+        self.max_step_ns = int(round(NS / config.sim.physics_hz))
+
+    def command(self, left_m_s: float, right_m_s: float) -> None:
+        self.robot.command(left_m_s, right_m_s)
+
+    def step_to(self, t_ns: int) -> None:
+        """Integrate up to `t_ns` in steps of at most one physics period."""
+        while self.t_ns < t_ns:
+            dt_ns = min(self.max_step_ns, t_ns - self.t_ns)
+            self.robot.step(dt_ns / NS)
+            self.t_ns += dt_ns
+
+    def truth(self) -> Truth:
+        p = self.robot.pose
+        return Truth(
+            stamp_ns=self.t_ns,
+            x_m=p.x_m,
+            y_m=p.y_m,
+            heading_rad=wrap_pi(p.heading_rad),
+            v_left_m_s=self.robot.wheel_left_m_s,
+            v_right_m_s=self.robot.wheel_right_m_s,
+        )
+
+    def compass_message(self) -> Compass:
+        r = self.robot
+        return self.compass.message(self.t_ns, r.pose.heading_rad, r.turn_rate_rad_s)
+
+    def odometry_message(self) -> Odometry:
+        r = self.robot
+        return self.odometry.message(self.t_ns, r.wheel_left_m_s, r.wheel_right_m_s)
