@@ -1,0 +1,584 @@
+"""A pure, fast renderer of the tiled floor as the downward camera sees it.
+
+Used by the simulator (30 fps at ≥10× real time) and by the vision tests and benchmark, so it is a
+warp of a precomputed periodic texture, never per-pixel Python.
+
+API::
+
+    from tileloc.render import FloorModel, Effects, render, FloorRenderer
+    cam = CameraModel(640, 480, px_per_tile=103.0)
+    img = render((x1, x2, x3), cam, FloorModel(), Effects(noise_sigma=5.0), rng)   # HxW uint8
+
+- `pose` = (x1, x2, x3): robot position in tile units and heading in rad, tile-math.md convention
+  (grout-line centres on integer x1 and integer x2). The camera maps pixels to the robot frame
+  exactly as `CameraModel.pixel_to_robot` says (intrinsics, distortion, mount offset and yaw), so an
+  image rendered with camera C and observed with the same C has y ~ pose exactly.
+- `FloorModel` (frozen, hashable): grout width (tile units; `FloorModel.with_grout_px` converts from
+  pixels), grout and tile grey levels (dark or light grout), marble texture, stains and dirt, and the
+  seed of the floor itself. The floor texture is an atlas of `atlas_tiles`² different tiles repeated
+  periodically (so no tile repeats inside one frame); it is built once per (floor, scale) and cached.
+- `Effects` (frozen): what the optics, light and sensor add, per frame: lighting gradient, vignetting,
+  a shadow over part of the frame, camera tilt (perspective: the camera rotates about the floor
+  point seen by the principal point, so tilt adds keystone, not an offset), Gaussian blur, motion
+  blur along the direction of travel, exposure gain (saturating), Gaussian noise, JPEG artefacts.
+  Order, as in a real camera: radiance (texture × light × shadow) → optics (tilt, lens, blur, motion)
+  → exposure → noise → 8-bit quantisation → JPEG.
+- `rng` (numpy Generator) drives the only per-frame randomness, the sensor noise: same seed, same
+  image. Noise is drawn as a random crop/sign of a fixed bank of Gaussian noise (drawing 300 k
+  normals costs 3 ms, a crop costs ~0.1 ms); within a frame it is white, across frames the crops
+  differ. Random *choices* of effects (angles, strengths) belong to the caller, e.g. `sample_case`.
+- `FloorRenderer(camera, floor)` holds the precomputed texture and maps; `render` caches renderers.
+
+Lens distortion is a property of the camera (`CameraModel.dist`): render with the true camera and
+observe with the model the vision is given (equal, or not when testing unmodelled distortion).
+
+`sample_case(condition, rng)` draws one frame of the vision robustness set (issue 4): pose, floor,
+effects, the true camera and the camera model given to the observer; `ROBUSTNESS_CONDITIONS` lists
+the conditions. Tests and the benchmark both use it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from tileloc.vision import CameraModel
+
+Pose = tuple[float, float, float]
+
+
+# --------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FloorModel:
+    """The floor: identical square tiles separated by grout, as a periodic texture.
+
+    Grey levels are on the 0–255 scale before lighting and exposure.
+    """
+
+    grout_width_tiles: float = 0.05
+    tile_level: float = 170.0
+    grout_level: float = 70.0  # below tile_level: dark grout; above: light grout
+    marble_amplitude: float = 0.0  # grey levels (peak-ish) of the marble veins and clouds
+    marble_scale_tiles: float = 0.35  # typical size of marble structure
+    tile_shade_sigma: float = 3.0  # tile-to-tile brightness variation (grey levels)
+    stains_per_tile: float = 0.0  # large soft blobs (dark or light)
+    stain_amplitude: float = 40.0
+    dirt_per_tile: float = 0.0  # small dark specks
+    atlas_tiles: int = 8
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.grout_width_tiles < 0.5):
+            raise ValueError(f"grout_width_tiles must be in (0, 0.5), got {self.grout_width_tiles}")
+        if self.atlas_tiles < 1:
+            raise ValueError("atlas_tiles must be >= 1")
+
+    @classmethod
+    def with_grout_px(cls, grout_width_px: float, px_per_tile: float, **kwargs: object) -> FloorModel:
+        """A floor whose grout is `grout_width_px` wide in a camera of `px_per_tile`."""
+        return cls(grout_width_tiles=grout_width_px / px_per_tile, **kwargs)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Per-frame optics, light and sensor effects; all default to "none"."""
+
+    noise_sigma: float = 0.0  # Gaussian sensor noise, grey levels
+    blur_sigma_px: float = 0.0  # Gaussian defocus
+    gradient: float = 0.0  # relative brightness change from one side of the frame to the other
+    gradient_angle_rad: float = 0.0  # direction of increasing brightness in the image (u right, v down)
+    vignetting: float = 0.0  # relative darkening at the corners (cos⁴-like, quadratic in radius)
+    shadow_fraction: float = 0.0  # part of the frame covered by a shadow, 0–1
+    shadow_level: float = 0.35  # brightness factor inside the shadow
+    shadow_angle_rad: float = 0.0  # the shadow comes in from this image direction
+    shadow_edge_px: float = 8.0  # width of the soft penumbra
+    tilt_rad: float = 0.0  # camera tilt away from straight down
+    tilt_axis_rad: float = 0.0  # image direction of the tilt axis
+    motion_blur_px: float = 0.0  # blur length along the direction of travel
+    motion_angle_rad: float = 0.0  # direction of travel in the robot frame (0 = forward)
+    exposure: float = 1.0  # gain; values above 255 saturate
+    jpeg_quality: int | None = None  # re-encode as JPEG at this quality (1–100)
+
+
+# --------------------------------------------------------------------------------------------------
+def _periodic_noise(n: int, scale_texels: float, rng: np.random.Generator) -> np.ndarray:
+    """Seamless (periodic) smooth noise of unit standard deviation, correlation length ~scale."""
+    white = rng.standard_normal((n, n))
+    k = np.fft.fftfreq(n)
+    k2 = k[:, None] ** 2 + k[None, :] ** 2
+    spectrum = np.exp(-2.0 * (math.pi * scale_texels) ** 2 * k2)
+    field_ = np.real(np.fft.ifft2(np.fft.fft2(white) * spectrum))
+    return field_ / (field_.std() + 1e-12)
+
+
+def _blobs(
+    img: np.ndarray,
+    count: int,
+    radius_range: tuple[float, float],
+    amp_range: tuple[float, float],
+    rng: np.random.Generator,
+) -> None:
+    """Add `count` soft Gaussian blobs, wrapping around the (periodic) atlas, in place."""
+    n = img.shape[0]
+    for _ in range(count):
+        r = rng.uniform(*radius_range)
+        amp = rng.uniform(*amp_range)
+        cu, cv = rng.uniform(0, n, size=2)
+        half = int(math.ceil(3 * r))
+        iu = np.arange(int(cu) - half, int(cu) + half + 1)
+        iv = np.arange(int(cv) - half, int(cv) + half + 1)
+        du = (iu - cu)[None, :]
+        dv = (iv - cv)[:, None]
+        # Irregular outline: an anisotropic Gaussian with random orientation.
+        a = rng.uniform(0.6, 1.4)
+        th = rng.uniform(0, math.pi)
+        ct, st = math.cos(th), math.sin(th)
+        p = (ct * du + st * dv) / a
+        q = (-st * du + ct * dv) * a
+        blob = amp * np.exp(-(p * p + q * q) / (2 * r * r))
+        img[np.ix_(iv % n, iu % n)] += blob
+
+
+def build_texture(floor: FloorModel, texels_per_tile: int) -> np.ndarray:
+    """The floor atlas: `atlas_tiles`·texels_per_tile square, uint8, periodic.
+
+    Texel (row j, column i) is the floor at w = (i, j)/texels_per_tile (texel centres); grout edges are
+    anti-aliased by exact box integration so sub-pixel positions survive the warp.
+    """
+    rng = np.random.default_rng(floor.seed)
+    p = int(texels_per_tile)
+    n_tiles = floor.atlas_tiles
+    n = n_tiles * p
+    idx = np.arange(n, dtype=np.float64)
+    # Distance (texels) of each texel centre to the nearest grout-line centre.
+    d = np.abs((idx + p / 2.0) % p - p / 2.0)
+    h = floor.grout_width_tiles * p / 2.0
+    cover = np.clip(np.minimum(d + 0.5, h) - np.maximum(d - 0.5, -h), 0.0, 1.0)
+    grout = 1.0 - (1.0 - cover[None, :]) * (1.0 - cover[:, None])  # rows: w2 lines, cols: w1 lines
+
+    tile = np.full((n, n), floor.tile_level, dtype=np.float64)
+    shades = rng.normal(0.0, floor.tile_shade_sigma, size=(n_tiles, n_tiles))
+    # Tile k spans texels [k·p, (k+1)·p) shifted by half a grout; the shade is per tile interior.
+    tile_index = ((idx + 0.5) // p).astype(int) % n_tiles
+    tile += shades[tile_index[:, None], tile_index[None, :]]
+    if floor.marble_amplitude > 0:
+        scale = max(floor.marble_scale_tiles * p, 1.0)
+        clouds = _periodic_noise(n, scale, rng)
+        turb = _periodic_noise(n, scale * 0.5, rng)
+        vein_freq = max(1, round(n_tiles * 1.3))
+        uu = idx[None, :] / n
+        vv = idx[:, None] / n
+        phase = 2 * math.pi * vein_freq * (uu + 0.6 * vv) + 2.5 * turb
+        veins = np.abs(np.sin(phase)) ** 0.25  # thin dark veins where sin ~ 0
+        # Different tiles are cut from different parts of the stone: break continuity across grout.
+        flip = rng.integers(0, 2, size=(n_tiles, n_tiles)).astype(bool)
+        marble = 0.5 * clouds + 1.2 * (veins - veins.mean())
+        flipped = marble[::-1, ::-1]
+        mask = flip[tile_index[:, None], tile_index[None, :]]
+        marble = np.where(mask, flipped, marble)
+        tile += floor.marble_amplitude * marble
+    if floor.stains_per_tile > 0:
+        count = rng.poisson(floor.stains_per_tile * n_tiles * n_tiles)
+        a = floor.stain_amplitude
+        _blobs(tile, count, (0.05 * p, 0.35 * p), (-a, 0.5 * a), rng)
+    if floor.dirt_per_tile > 0:
+        count = rng.poisson(floor.dirt_per_tile * n_tiles * n_tiles)
+        _blobs(tile, count, (0.6, 2.5), (-90.0, -30.0), rng)
+    grout_img = floor.grout_level + 3.0 * rng.standard_normal((n, n))
+    out = tile * (1.0 - grout) + grout_img * grout
+    if floor.dirt_per_tile > 0 or floor.stains_per_tile > 0:
+        # Dirt lies on the grout as well.
+        dirt = np.zeros((n, n))
+        _blobs(
+            dirt,
+            rng.poisson(0.3 * floor.stains_per_tile * n_tiles * n_tiles),
+            (0.05 * p, 0.2 * p),
+            (-0.5 * floor.stain_amplitude, 0.0),
+            rng,
+        )
+        out += dirt
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------------------------------
+_NOISE_BANK_SEED = 0x711E10C
+
+
+class FloorRenderer:
+    """Renders one floor for one camera; holds the texture atlas and the precomputed pixel maps."""
+
+    def __init__(self, camera: CameraModel, floor: FloorModel, texels_per_tile: int | None = None) -> None:
+        self.camera = camera
+        self.floor = floor
+        self.texels_per_tile = int(texels_per_tile or max(8, round(camera.px_per_tile)))
+        self.period_tiles = floor.atlas_tiles
+        atlas = build_texture(floor, self.texels_per_tile)
+        # Warping with BORDER_WRAP is 5-10x slower than an in-bounds warp: pad the atlas periodically
+        # by more than the frame's reach, and sample at (translation mod period) + pad instead.
+        v, u = np.array([0, 0, camera.height - 1, camera.height - 1.0]), np.array([0, camera.width - 1.0] * 2)
+        a1, a2 = camera.pixel_to_robot(u, v)
+        reach_tiles = float(np.max(np.hypot(a1, a2))) * 1.3 + 1.0
+        self._pad = int(math.ceil(reach_tiles * self.texels_per_tile))
+        self.texture = np.pad(atlas, self._pad, mode="wrap")
+        self._maps: OrderedDict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        h, w = camera.height, camera.width
+        bank_rng = np.random.default_rng(_NOISE_BANK_SEED)
+        self._noise_bank = bank_rng.standard_normal((h + 97, w + 131), dtype=np.float32)
+        cx, cy = camera.centre_px
+        self._du = (np.arange(w, dtype=np.float32) - cx)[None, :]
+        self._dv = (np.arange(h, dtype=np.float32) - cy)[:, None]
+        self._r2 = None
+
+    # -- geometry ----------------------------------------------------------------------------------
+    def robot_maps(self, tilt_rad: float = 0.0, tilt_axis_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel, the robot-frame point a (tile units) it sees, for this tilt (cached)."""
+        key = (float(tilt_rad), float(tilt_axis_rad))
+        if key in self._maps:
+            self._maps.move_to_end(key)
+            return self._maps[key]
+        cam = self.camera
+        v, u = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
+        ui, vi = cam.undistort_px(u, v)
+        if tilt_rad:
+            ui, vi = _untilt(cam, ui, vi, tilt_rad, tilt_axis_rad)
+        a1, a2 = cam.camera_to_robot(*cam.ideal_px_to_camera(ui, vi))
+        maps = (a1.astype(np.float32), a2.astype(np.float32))
+        self._maps[key] = maps
+        if len(self._maps) > 4:
+            self._maps.popitem(last=False)
+        return maps
+
+    def _sample(self, pose: Pose, effects: Effects) -> np.ndarray:
+        cam = self.camera
+        x1, x2, x3 = (float(c) for c in pose)
+        p = float(self.texels_per_tile)
+        n = self.period_tiles
+        c3, s3 = math.cos(x3), math.sin(x3)
+        size = (cam.width, cam.height)
+        flags = cv2.INTER_LINEAR
+        if cam.is_pinhole_affine and not effects.tilt_rad:
+            # w = x + Rot(x3)·(o + Rot(ψ)·C·(u, v, 1)): affine in the pixel, one warpAffine.
+            o1, o2 = cam.mount_offset_tiles
+            t1 = (x1 + c3 * o1 - s3 * o2) % n
+            t2 = (x2 + s3 * o1 + c3 * o2) % n
+            ang = x3 + cam.mount_yaw_rad
+            rot = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+            m = rot @ cam.camera_affine()
+            m[:, 2] += (t1, t2)
+            m *= p
+            m[:, 2] += self._pad
+            return cv2.warpAffine(
+                self.texture, m, size, flags=flags | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT
+            )
+        a1, a2 = self.robot_maps(effects.tilt_rad, effects.tilt_axis_rad)
+        t1 = (x1 % n) * p + self._pad
+        t2 = (x2 % n) * p + self._pad
+        map_x = cv2.addWeighted(a1, p * c3, a2, -p * s3, t1)
+        map_y = cv2.addWeighted(a1, p * s3, a2, p * c3, t2)
+        return cv2.remap(self.texture, map_x, map_y, flags, borderMode=cv2.BORDER_REFLECT)
+
+    # -- the frame ---------------------------------------------------------------------------------
+    def render(
+        self, pose: Pose, effects: Effects | None = None, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        """The HxW uint8 grey image seen from `pose` (see the module docstring for the order)."""
+        fx = effects or Effects()
+        img = self._sample(pose, fx)
+        gain = self._light(fx)
+        blur = fx.blur_sigma_px > 0 or fx.motion_blur_px > 0
+        needs_float = gain is not None or fx.exposure != 1.0 or fx.noise_sigma > 0
+        if not needs_float:
+            if blur:
+                img = self._blur(img, fx)
+            return _jpeg(img, fx.jpeg_quality)
+        f = img.astype(np.float32)
+        if gain is not None:
+            f *= gain
+        if blur:
+            f = self._blur(f, fx)
+        if fx.exposure != 1.0:
+            f *= np.float32(fx.exposure)
+        if fx.noise_sigma > 0:
+            f += self._noise(fx.noise_sigma, rng)
+        out = np.clip(f, 0, 255, out=f)
+        img = cv2.convertScaleAbs(out)  # rounds to nearest, saturating
+        return _jpeg(img, fx.jpeg_quality)
+
+    def _light(self, fx: Effects) -> np.ndarray | None:
+        """Lighting gradient × vignetting × shadow, as one float32 gain image (None if all off)."""
+        if not (fx.gradient or fx.vignetting or fx.shadow_fraction):
+            return None
+        cam = self.camera
+        half_diag = 0.5 * math.hypot(cam.width, cam.height)
+        gain = np.ones((cam.height, cam.width), dtype=np.float32)
+        if fx.gradient:
+            g = fx.gradient / (2 * half_diag)
+            gain = gain + (
+                np.float32(g * math.cos(fx.gradient_angle_rad)) * self._du
+                + np.float32(g * math.sin(fx.gradient_angle_rad)) * self._dv
+            )
+        if fx.vignetting:
+            if self._r2 is None:
+                self._r2 = (self._du**2 + self._dv**2) / np.float32(half_diag**2)
+            gain = gain * (1.0 - np.float32(fx.vignetting) * self._r2)
+        if fx.shadow_fraction > 0:
+            # A straight soft-edged shadow entering from direction `shadow_angle_rad`.
+            cu, su = math.cos(fx.shadow_angle_rad), math.sin(fx.shadow_angle_rad)
+            lin = np.float32(cu) * self._du + np.float32(su) * self._dv
+            coarse = lin[::8, ::8]
+            thr = float(np.quantile(coarse, 1.0 - min(fx.shadow_fraction, 1.0)))
+            edge = max(fx.shadow_edge_px, 0.5)
+            t = np.clip((lin - np.float32(thr)) / np.float32(edge) + 0.5, 0.0, 1.0)
+            gain = gain * (1.0 - np.float32(1.0 - fx.shadow_level) * t)
+        return np.asarray(gain, dtype=np.float32)
+
+    def _blur(self, img: np.ndarray, fx: Effects) -> np.ndarray:
+        if fx.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), fx.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+        if fx.motion_blur_px > 1.0:
+            img = cv2.filter2D(img, -1, self._motion_kernel(fx), borderType=cv2.BORDER_REFLECT)
+        return img
+
+    def _motion_kernel(self, fx: Effects) -> np.ndarray:
+        """A line kernel along the image direction of travel (robot forward = image up by default)."""
+        # Direction of travel in R → camera frame → image (u right, v down).
+        ang = fx.motion_angle_rad - self.camera.mount_yaw_rad
+        c1, c2 = math.cos(ang), math.sin(ang)
+        du, dv = -c2, -c1
+        length = fx.motion_blur_px
+        size = int(math.ceil(length)) | 1
+        k = np.zeros((size, size), dtype=np.float32)
+        centre = size // 2
+        steps = max(4 * size, 8)
+        for t in np.linspace(-length / 2, length / 2, steps):
+            x, y = centre + t * du, centre + t * dv
+            x0, y0 = int(math.floor(x)), int(math.floor(y))
+            fx_, fy_ = x - x0, y - y0
+            for yy, xx, w in (
+                (y0, x0, (1 - fx_) * (1 - fy_)),
+                (y0, x0 + 1, fx_ * (1 - fy_)),
+                (y0 + 1, x0, (1 - fx_) * fy_),
+                (y0 + 1, x0 + 1, fx_ * fy_),
+            ):
+                if 0 <= yy < size and 0 <= xx < size:
+                    k[yy, xx] += w
+        return k / k.sum()
+
+    def _noise(self, sigma: float, rng: np.random.Generator | None) -> np.ndarray:
+        rng = rng if rng is not None else np.random.default_rng()
+        cam = self.camera
+        bank = self._noise_bank
+        oy = int(rng.integers(0, bank.shape[0] - cam.height + 1))
+        ox = int(rng.integers(0, bank.shape[1] - cam.width + 1))
+        crop = bank[oy : oy + cam.height, ox : ox + cam.width]
+        flip = int(rng.integers(0, 4))
+        if flip & 1:
+            crop = crop[::-1]
+        if flip & 2:
+            crop = crop[:, ::-1]
+        sign = np.float32(sigma if rng.integers(0, 2) else -sigma)
+        return crop * sign
+
+
+def _untilt(
+    cam: CameraModel, ui: np.ndarray, vi: np.ndarray, tilt_rad: float, axis_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ideal pixel of a tilted camera → ideal pixel of the untilted one seeing the same floor point.
+
+    The camera is rotated by `tilt_rad` about an axis in the image plane at angle `axis_rad`, and moved
+    so that its principal ray still meets the floor at the same point (tilt adds keystone, no offset).
+    """
+    (fx, fy), (cx, cy) = cam.focal_px, cam.centre_px
+    x = (ui - cx) / fx
+    y = (vi - cy) / fy
+    ax, ay = math.cos(axis_rad), math.sin(axis_rad)
+    rot, _ = cv2.Rodrigues(np.array([ax * tilt_rad, ay * tilt_rad, 0.0]))
+    dx = rot[0, 0] * x + rot[0, 1] * y + rot[0, 2]
+    dy = rot[1, 0] * x + rot[1, 1] * y + rot[1, 2]
+    dz = rot[2, 0] * x + rot[2, 1] * y + rot[2, 2]
+    x0, y0 = rot[0, 2] / rot[2, 2], rot[1, 2] / rot[2, 2]
+    return cx + fx * (dx / dz - x0), cy + fy * (dy / dz - y0)
+
+
+def _jpeg(img: np.ndarray, quality: int | None) -> np.ndarray:
+    if quality is None:
+        return img
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV always encodes a grey uint8 image
+        raise RuntimeError("JPEG encoding failed")
+    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+
+
+_RENDERERS: OrderedDict[tuple[CameraModel, FloorModel], FloorRenderer] = OrderedDict()
+
+
+def renderer_for(camera: CameraModel, floor: FloorModel) -> FloorRenderer:
+    """A cached FloorRenderer (textures cost tens of ms to build; frames cost a few ms)."""
+    key = (camera, floor)
+    r = _RENDERERS.get(key)
+    if r is None:
+        r = FloorRenderer(camera, floor)
+        _RENDERERS[key] = r
+        if len(_RENDERERS) > 48:
+            _RENDERERS.popitem(last=False)
+    else:
+        _RENDERERS.move_to_end(key)
+    return r
+
+
+def render(
+    pose: Pose,
+    camera: CameraModel,
+    floor: FloorModel | None = None,
+    effects: Effects | None = None,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """The HxW uint8 image `camera` sees from `pose` on `floor` with `effects` (module docstring)."""
+    return renderer_for(camera, floor or FloorModel()).render(pose, effects, rng)
+
+
+# --------------------------------------------------------------------------------------------------
+# The vision robustness set (issue 4). Conditions are drawn from small discrete sets of floors so
+# the texture cache stays useful; poses cover every heading in [0, 2π) and every offset.
+
+ROBUSTNESS_CONDITIONS: tuple[str, ...] = (
+    "clean",
+    "noise",
+    "blur",
+    "lighting",
+    "grout_thin",
+    "grout_thick",
+    "light_grout",
+    "marble",
+    "stains",
+    "shadow",
+    "jpeg",
+    "tilt",
+    "distortion_known",
+    "distortion_unknown",
+    "motion_blur",
+    "combined",
+)
+
+DEFAULT_CAMERA = CameraModel(width=640, height=480, px_per_tile=103.0)
+_DISTORTED = dict(fx=560.0, fy=560.0, dist=(-0.12, 0.03, 0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True)
+class Case:
+    """One frame of the robustness set: render with `render_camera`, observe with `model_camera`."""
+
+    condition: str
+    pose: Pose
+    floor: FloorModel
+    effects: Effects
+    render_camera: CameraModel
+    model_camera: CameraModel
+    extras: dict[str, float] = field(default_factory=dict)
+
+
+def _floor(
+    rng: np.random.Generator,
+    px_per_tile: float,
+    grout_px: float | None = None,
+    light: bool = False,
+    marble: bool = False,
+    stains: bool = False,
+) -> FloorModel:
+    grout_px = grout_px if grout_px is not None else float(rng.choice([3.0, 5.0, 8.0]))
+    levels = dict(tile_level=120.0, grout_level=215.0) if light else dict(tile_level=175.0, grout_level=75.0)
+    return FloorModel.with_grout_px(
+        grout_px,
+        px_per_tile,
+        marble_amplitude=18.0 if marble else 0.0,
+        stains_per_tile=0.6 if stains else 0.0,
+        dirt_per_tile=3.0 if stains else 0.0,
+        seed=int(rng.integers(0, 3)),
+        **levels,
+    )
+
+
+def sample_case(condition: str, rng: np.random.Generator, camera: CameraModel = DEFAULT_CAMERA) -> Case:
+    """One random frame of robustness condition `condition` (see ROBUSTNESS_CONDITIONS)."""
+    if condition not in ROBUSTNESS_CONDITIONS:
+        raise ValueError(
+            f"unknown robustness condition {condition!r}; known: {', '.join(ROBUSTNESS_CONDITIONS)}"
+        )
+    s = camera.px_per_tile
+    pose = (float(rng.uniform(-50, 50)), float(rng.uniform(-50, 50)), float(rng.uniform(0, 2 * math.pi)))
+    base_noise = float(rng.uniform(1.0, 3.0))  # every real sensor has some
+    fx = Effects(noise_sigma=base_noise)
+    floor = _floor(rng, s)
+    render_cam = model_cam = camera
+    ang = float(rng.uniform(0, 2 * math.pi))
+    if condition == "noise":
+        fx = replace(fx, noise_sigma=float(rng.uniform(5.0, 20.0)))
+    elif condition == "blur":
+        fx = replace(fx, blur_sigma_px=float(rng.uniform(0.5, 2.0)))
+    elif condition == "lighting":
+        fx = replace(
+            fx,
+            gradient=float(rng.uniform(0.2, 0.6)),
+            gradient_angle_rad=ang,
+            vignetting=float(rng.uniform(0.2, 0.5)),
+        )
+    elif condition == "grout_thin":
+        floor = _floor(rng, s, grout_px=2.0)
+    elif condition == "grout_thick":
+        floor = _floor(rng, s, grout_px=15.0)
+    elif condition == "light_grout":
+        floor = _floor(rng, s, light=True)
+    elif condition == "marble":
+        floor = _floor(rng, s, marble=True)
+    elif condition == "stains":
+        floor = _floor(rng, s, stains=True)
+    elif condition == "shadow":
+        fx = replace(
+            fx,
+            shadow_fraction=float(rng.uniform(0.1, 0.3)),
+            shadow_angle_rad=ang,
+            shadow_level=float(rng.uniform(0.3, 0.6)),
+            shadow_edge_px=float(rng.uniform(2.0, 20.0)),
+        )
+    elif condition == "jpeg":
+        fx = replace(fx, jpeg_quality=int(rng.integers(25, 75)))
+    elif condition == "tilt":
+        fx = replace(fx, tilt_rad=math.radians(float(rng.uniform(0.5, 3.0))), tilt_axis_rad=ang)
+    elif condition == "distortion_known":
+        render_cam = model_cam = replace(camera, **_DISTORTED)  # type: ignore[arg-type]
+    elif condition == "distortion_unknown":
+        k1 = float(rng.uniform(-0.04, 0.04))
+        render_cam = replace(camera, fx=640.0, fy=640.0, dist=(k1, 0.0, 0.0, 0.0, 0.0))
+    elif condition == "motion_blur":
+        fx = replace(
+            fx,
+            motion_blur_px=float(rng.uniform(2.0, 10.0)),
+            motion_angle_rad=float(rng.choice([0.0, math.pi])) + float(rng.normal(0, 0.1)),
+        )
+    elif condition == "combined":
+        floor = _floor(
+            rng,
+            s,
+            grout_px=float(rng.choice([2.0, 4.0, 8.0, 15.0])),
+            light=bool(rng.integers(0, 2)),
+            marble=bool(rng.integers(0, 2)),
+            stains=bool(rng.integers(0, 2)),
+        )
+        fx = Effects(
+            noise_sigma=float(rng.uniform(2.0, 10.0)),
+            blur_sigma_px=float(rng.uniform(0.0, 1.2)),
+            gradient=float(rng.uniform(0.0, 0.4)),
+            gradient_angle_rad=ang,
+            vignetting=float(rng.uniform(0.0, 0.3)),
+            shadow_fraction=float(rng.choice([0.0, rng.uniform(0.05, 0.2)])),
+            shadow_angle_rad=float(rng.uniform(0, 2 * math.pi)),
+            tilt_rad=math.radians(float(rng.uniform(0.0, 1.5))),
+            tilt_axis_rad=float(rng.uniform(0, 2 * math.pi)),
+            motion_blur_px=float(rng.uniform(0.0, 4.0)),
+            jpeg_quality=int(rng.choice([40, 60, 90])),
+        )
+    return Case(condition, pose, floor, fx, render_cam, model_cam)
