@@ -1,0 +1,103 @@
+"""Test rig for the CAN driver: the node on a manual clock, and a raw python-can `virtual` bus
+playing the devices, so each test can send exact frames and see exactly what the driver sent."""
+
+from __future__ import annotations
+
+import struct
+import uuid
+from typing import Any
+
+import can
+
+from tileloc.drivers.can import CanNode
+from tileloc.drivers.can_profile import load_profile
+from tileloc.runtime.config import load_config
+from tileloc.runtime.messages import encode
+from tileloc.runtime.node import NodeHost
+
+MS = 1_000_000
+
+
+def unique_channel() -> str:
+    return f"test-{uuid.uuid4().hex}"
+
+
+class Rig:
+    def __init__(self, overrides: list[str] | None = None, interface: str = "virtual") -> None:
+        self.channel = unique_channel()
+        self.config = load_config(
+            overrides=[f"can.channel={self.channel}", f"can.interface={interface}", *(overrides or [])]
+        )
+        self.profile = load_profile(self.config)
+        self.t_ns = 1_000 * MS
+        self.out: list[tuple[int, str, Any]] = []
+        self.dev = can.Bus(interface="virtual", channel=self.channel)  # sees the driver's first frames
+        self.host = NodeHost(CanNode, self.config, lambda: self.t_ns, self._send)
+        self.node: CanNode = self.host.node  # type: ignore[assignment]
+        self.host.start()
+
+    def _send(self, path: str, msg: Any) -> None:
+        self.out.append((self.t_ns, path, msg))
+
+    def tick(self, n: int = 1, dt_ms: float = 5.0) -> None:
+        for _ in range(n):
+            self.t_ns += int(dt_ms * MS)
+            self.host.tick()
+
+    def deliver(self, path: str, msg: Any) -> bool:
+        return self.host.deliver(path, encode(msg)[0])
+
+    def frames(self) -> list[can.Message]:
+        out = []
+        while (m := self.dev.recv(0)) is not None:
+            out.append(m)
+        return out
+
+    def published(self, path: str) -> list[Any]:
+        return [m for _, p, m in self.out if p == path]
+
+    def detail(self, key: str, default: Any = 0) -> Any:
+        return self.host.detail.get(key, default)
+
+    def send(self, can_id: int, data: bytes) -> None:
+        self.dev.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    def close(self) -> None:
+        self.host.stop()
+        self.dev.shutdown()
+
+
+def sdo_writes(frames: list[can.Message]) -> list[tuple[int, int, int, int]]:
+    """(node id, index, subindex, int32 value) of every expedited 4-byte SDO download."""
+    out = []
+    for m in frames:
+        if 0x600 < m.arbitration_id <= 0x67F and m.data[0] == 0x23:
+            _, index, sub, value = struct.unpack("<BHBi", bytes(m.data))
+            out.append((m.arbitration_id - 0x600, index, sub, value))
+        elif 0x600 < m.arbitration_id <= 0x67F and m.data[0] == 0x2F:  # 1-byte download
+            _, index, sub, value = struct.unpack("<BHBB3x", bytes(m.data))
+            out.append((m.arbitration_id - 0x600, index, sub, value))
+    return out
+
+
+def sdo_reads(frames: list[can.Message]) -> list[tuple[int, int, int]]:
+    out = []
+    for m in frames:
+        if 0x600 < m.arbitration_id <= 0x67F and m.data[0] == 0x40:
+            _, index, sub = struct.unpack_from("<BHB", bytes(m.data))
+            out.append((m.arbitration_id - 0x600, index, sub))
+    return out
+
+
+def answer(rig: Rig, frames: list[can.Message], rpm: dict[tuple[int, int], int] | None = None) -> None:
+    """Answer every SDO request in `frames` as a Roboteq would: acks, and speeds from `rpm`."""
+    for m in frames:
+        if not 0x600 < m.arbitration_id <= 0x67F:
+            continue
+        node = m.arbitration_id - 0x600
+        _, index, sub = struct.unpack_from("<BHB", bytes(m.data))
+        if m.data[0] & 0xE0 == 0x20:
+            rig.send(0x580 + node, struct.pack("<BHB4x", 0x60, index, sub))
+        elif m.data[0] == 0x40:
+            value = (rpm or {}).get((node, sub), 0)
+            rig.send(0x580 + node, struct.pack("<BHBi", 0x43, index, sub, value))
