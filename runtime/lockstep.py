@@ -21,6 +21,8 @@ NS = 1_000_000_000
 
 # (path, msg, payload, encoding, t_ns): sees every message published, health included.
 Tap = Callable[[str, Any, bytes, str, int], None]
+# (msg, t_ns) → what the subscribers get instead: messages, or raw bytes (garbage), or nothing.
+Interceptor = Callable[[Any, int], list[Any]]
 
 
 class Lockstep:
@@ -32,6 +34,7 @@ class Lockstep:
         self._events: list[tuple[int, int, Callable[[], None]]] = []
         self._order = itertools.count()
         self._taps: list[Tap] = []
+        self._interceptors: dict[str, Interceptor] = {}
         self._health_period_ns = int(health_period_s * NS)
         self.delivered = 0
 
@@ -50,6 +53,14 @@ class Lockstep:
 
     def tap(self, callback: Tap) -> None:
         self._taps.append(callback)
+
+    def intercept(self, path: str, fn: Interceptor) -> None:
+        """Put `fn` between the publishers of `path` and its subscribers (fault injection).
+
+        Taps see what the subscribers get (what the robot would have received), so a recording
+        of a faulty run replays the fault.
+        """
+        self._interceptors[path] = fn
 
     def clock(self) -> int:
         return self.now_ns
@@ -78,12 +89,17 @@ class Lockstep:
             self.at(self.now_ns, lambda h=host: h.deliver(path, payload))
 
     def _publish(self, path: str, msg: Any) -> None:
-        payload, encoding = encode(msg)
-        for tap in self._taps:
-            tap(path, msg, payload, encoding, self.now_ns)
-        for host in self._subs.get(path, ()):
-            self.delivered += 1
-            self.at(self.now_ns, lambda h=host: h.deliver(path, payload))
+        fn = self._interceptors.get(path)
+        for item in [msg] if fn is None else fn(msg, self.now_ns):
+            if isinstance(item, bytes | bytearray):
+                payload, encoding = bytes(item), "application/octet-stream"
+            else:
+                payload, encoding = encode(item)
+            for tap in self._taps:
+                tap(path, item, payload, encoding, self.now_ns)
+            for host in self._subs.get(path, ()):
+                self.delivered += 1
+                self.at(self.now_ns, lambda h=host, p=payload: h.deliver(path, p))
 
     # -- running ----------------------------------------------------------------------------
     def run_until(self, t_ns: int) -> None:

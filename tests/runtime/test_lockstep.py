@@ -133,3 +133,20 @@ def test_garbage_on_every_input_key_is_counted_and_good_messages_still_flow(spec
     ls.run_for(1.0)  # still ticking and reporting health afterwards
     assert host.health().alive
     ls.stop()
+
+
+def test_an_interceptor_sits_between_publisher_and_subscribers() -> None:
+    ls = Lockstep(load_config())
+    seen: list[object] = []
+    ls.tap(lambda path, msg, *_: seen.append(msg) if path == "sensors/compass" else None)
+
+    def every_other_dropped_and_garbage_added(msg: m.Compass, t_ns: int) -> list[object]:
+        return [] if msg.seq % 2 else [msg, b"\xff garbage"]
+
+    ls.intercept("sensors/compass", every_other_dropped_and_garbage_added)
+    ls.add(Talker)
+    relay = ls.add(Relay)
+    ls.run_for(1.0)
+    assert relay.received == {"sensors/compass": 10}
+    assert relay.rejected == {"sensors/compass": 10}
+    assert sum(isinstance(s, bytes) for s in seen) == 10  # taps see what subscribers got
