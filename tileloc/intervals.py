@@ -214,7 +214,8 @@ def normalize_heading(lo: float, hi: float) -> Iv:
 
 
 def heading_in(theta_rad: float, lo: float, hi: float, tol: float = 0.0) -> bool:
-    """Whether the real heading θ lies in [lo − tol, hi + tol] modulo 2π (for tests and checks)."""
+    """Whether θ lies in [lo − tol, hi + tol] modulo 2π. A float check (θ mod 2π rounds), for tests
+    and diagnostics only, never for the enclosure itself; use a tol of about 1e-9."""
     if hi - lo >= TWO_PI_LO:
         return True
     d = (theta_rad - lo) % (2.0 * math.pi)
