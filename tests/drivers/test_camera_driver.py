@@ -1,0 +1,142 @@
+"""CameraNode through OpenCV VideoCapture itself, reading image sequences and a video written here."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tileloc.drivers.camera import BACKOFF_MIN_S, CameraNode
+from tileloc.runtime.config import load_config
+from tileloc.runtime.messages import Image, decode, encode
+from tileloc.runtime.node import NodeHost
+
+
+def write_sequence(folder: Path, n: int, w: int = 64, h: int = 48) -> list[np.ndarray]:
+    """Colour PNG frames, each with a different pattern; returns their grey versions."""
+    folder.mkdir(parents=True, exist_ok=True)
+    greys = []
+    rng = np.random.default_rng(1)
+    for i in range(n):
+        bgr = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        bgr[:, : 4 + i] = (255, 0, 0)
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), bgr)
+        greys.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+    return greys
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t_ns = 5_000_000_000
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+
+def make(device: str, fps: float = 30.0) -> tuple[NodeHost, list, Clock]:
+    cfg = load_config(
+        overrides=[f"camera.device={device}", "camera.width=64", "camera.height=48", f"camera.fps={fps}"]
+    )
+    out: list = []
+    clock = Clock()
+    host = NodeHost(CameraNode, cfg, clock, lambda path, msg: out.append((path, msg)))
+    host.start()
+    return host, out, clock
+
+
+def test_frames_are_grey_with_the_grab_stamp(tmp_path: Path) -> None:
+    greys = write_sequence(tmp_path, 3)
+    host, out, clock = make(str(tmp_path / "frame_%04d.png"))
+    node: CameraNode = host.node  # type: ignore[assignment]
+    for i in range(3):
+        clock.t_ns += 33_000_000
+        got = node.grab()
+        assert got is not None
+        node.publish(*got)
+        path, img = out[-1]
+        assert path == "camera/image" and isinstance(img, Image)
+        assert img.header.stamp_ns == clock.t_ns and img.header.encoding == "mono8"
+        assert (img.header.width, img.header.height) == (64, 48)
+        np.testing.assert_array_equal(img.pixels, greys[i])
+        again = decode(encode(img)[0], Image)  # what a subscriber gets
+        np.testing.assert_array_equal(again.pixels, greys[i])
+    host.stop()
+
+
+def test_a_video_file_plays_too(tmp_path: Path) -> None:
+    video = tmp_path / "floor.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    assert writer.isOpened()
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    host, out, _ = make(str(video))
+    node: CameraNode = host.node  # type: ignore[assignment]
+    means = []
+    for _ in range(5):
+        got = node.grab()
+        assert got is not None
+        means.append(float(got[1].mean()))
+    assert means == pytest.approx([0, 40, 80, 120, 160], abs=3)
+    host.stop()
+
+
+def test_drops_are_counted_from_grab_gaps(tmp_path: Path) -> None:
+    write_sequence(tmp_path, 1)
+    host, _, clock = make(str(tmp_path / "frame_%04d.png"), fps=10.0)
+    node: CameraNode = host.node  # type: ignore[assignment]
+    pixels = np.zeros((48, 64), np.uint8)
+    for dt_ms in (0, 100, 100, 400, 110):  # one gap of 4 periods: 3 frames lost
+        clock.t_ns += dt_ms * 1_000_000
+        node.publish(clock.t_ns, pixels)
+    assert host.detail["frame_drops"] == 3
+
+
+def test_a_missing_device_backs_off_and_reconnects_when_it_appears(tmp_path: Path) -> None:
+    host, out, _ = make(str(tmp_path / "cam" / "frame_%04d.png"))
+    node: CameraNode = host.node  # type: ignore[assignment]
+    waits = []
+    for _ in range(4):
+        got = node.grab()
+        assert got is None
+        waits.append(node.step_status(False))
+    assert host.status == "no-device"
+    assert waits == pytest.approx([BACKOFF_MIN_S * 2**i for i in range(4)])
+    assert host.detail["open_failures"] == 4
+    write_sequence(tmp_path / "cam", 2)
+    got = node.grab()
+    assert got is not None
+    assert node.step_status(True) == 0.0 and host.status == "ok"
+    assert node.backoff_s == BACKOFF_MIN_S
+
+
+def test_a_source_that_stops_delivering_is_reopened(tmp_path: Path) -> None:
+    write_sequence(tmp_path, 2)
+    host, _, _ = make(str(tmp_path / "frame_%04d.png"))
+    node: CameraNode = host.node  # type: ignore[assignment]
+    assert node.grab() is not None and node.grab() is not None
+    for _ in range(3):  # the sequence has ended: reads fail
+        assert node.grab() is None
+    assert host.detail["read_failures"] == 3 and host.detail["reconnects"] == 1
+    assert node.cap is None
+    assert node.grab() is not None  # reopened from the start
+
+
+def test_background_publishes_paced_frames(tmp_path: Path) -> None:
+    write_sequence(tmp_path, 50)
+    host, out, _ = make(str(tmp_path / "frame_%04d.png"), fps=50.0)
+    node: CameraNode = host.node  # type: ignore[assignment]
+
+    async def run() -> None:
+        task = asyncio.create_task(node.background())
+        await asyncio.sleep(0.3)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(run())
+    host.stop()
+    n = len([1 for p, _ in out if p == "camera/image"])
+    assert 5 <= n <= 20  # ~15 at 50 fps in 0.3 s, not the 50 the files would give unpaced
