@@ -192,6 +192,8 @@ class SimConfig(Section):
     # Who drives: the controller node, the scripted open-loop Lissajous, or controller if installed.
     drive: Literal["auto", "controller", "scripted"] = "auto"
     truth_hz: Pos = 100.0
+    # How often the sim node serves the CAN emulator (answers SDOs, sends SBG frames).
+    can_poll_hz: Pos = 500.0
     # Saturn drive train: first-order motor lag, wheel acceleration limit, and ground slip
     # (ground speed = wheel speed × (1 − s), s wandering in [0, odometry.slip] with this time scale).
     motor_tau_s: NonNeg = 0.08

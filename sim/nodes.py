@@ -80,7 +80,7 @@ class SimNode(Node):
             self._emit[COMPASS] = self._compass
             self._emit[ODOMETRY] = self._odometry
         else:
-            self.emulator = make_emulator(cfg)
+            self.emulator = make_emulator(cfg, self.world)
             self._cadences[CAN] = Cadence(t0, emulator_rate_hz(cfg))
             self._emit[CAN] = self._can
         self._truth()
@@ -88,9 +88,8 @@ class SimNode(Node):
 
     def stop(self) -> None:
         if self.emulator is not None:
-            close = getattr(self.emulator, "shutdown", None) or getattr(self.emulator, "close", None)
-            if close is not None:
-                close()
+            self.emulator.bus.shutdown()
+            self.emulator = None
 
     # -- inputs ---------------------------------------------------------------------------------
     def on_wheels(self, msg: WheelCommand) -> None:
@@ -151,12 +150,9 @@ class SimNode(Node):
         self.ctx.publish("sensors/odometry", self.world.odometry_message())
 
     def _can(self) -> None:
+        """Serve the bus: the driver's SDOs are answered, sensor frames sent, targets applied."""
         assert self.world is not None and self.emulator is not None
-        r = self.world.robot
-        feed_emulator(self.emulator, self.world)
-        cmd = emulator_command(self.emulator)
-        if cmd is not None:
-            r.command(*cmd)
+        self.emulator.poll(self.world.t_ns)
 
     def _frame(self) -> None:
         assert self.world is not None and self.camera is not None
@@ -185,30 +181,52 @@ def attach_lockstep(lockstep: Any, host: Any) -> None:
 
 
 # -- the CAN emulator seam (sim/can_emulator.py, by the CAN engineer) ---------------------------
-def make_emulator(config: Config) -> Any:
-    from tileloc.sim.can_emulator import SaturnEmulator  # type: ignore[import-not-found]
+class SaturnPlant:
+    """The emulator's `Plant` view of our Saturn: targets in, true wheel speeds and heading out.
 
-    return SaturnEmulator(config)
+    The world integrates the robot itself (`step_plant=False`): `step` is a no-op here.
+    """
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def set_wheel_targets(self, targets: Any, now_ns: int) -> None:
+        fl, fr, bl, br = targets
+        self.world.robot.command(0.5 * (fl + bl), 0.5 * (fr + br))
+
+    def wheel_speeds(self) -> Any:
+        from tileloc.sim.can_emulator import Wheels
+
+        r = self.world.robot
+        return Wheels(r.wheel_left_m_s, r.wheel_right_m_s, r.wheel_left_m_s, r.wheel_right_m_s)
+
+    def heading_rad(self) -> float:
+        return self.world.robot.pose.heading_rad
+
+    def yaw_rate_rad_s(self) -> float:
+        return self.world.robot.turn_rate_rad_s
+
+    def step(self, now_ns: int) -> None:
+        pass
+
+    def pose(self) -> tuple[float, float, float]:
+        p = self.world.robot.pose
+        return p.x_m, p.y_m, p.heading_rad
+
+
+def make_emulator(config: Config, world: World) -> Any:
+    """The Saturn CAN emulator on the driver's bus (can.interface/channel), fed by `world`."""
+    import can
+
+    from tileloc.sim.can_emulator import SaturnCanEmulator
+
+    c = config.can
+    bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+    return SaturnCanEmulator(bus, config, SaturnPlant(world), step_plant=False, start_ns=world.t_ns)
 
 
 def emulator_rate_hz(config: Config) -> float:
-    return max(config.can.rate_hz, config.compass.rate_hz, config.odometry.rate_hz)
-
-
-def feed_emulator(emulator: Any, world: World) -> None:
-    r = world.robot
-    emulator.set_truth(
-        t_ns=world.t_ns,
-        wheel_left_m_s=r.wheel_left_m_s,
-        wheel_right_m_s=r.wheel_right_m_s,
-        heading_rad=r.pose.heading_rad,
-        turn_rate_rad_s=r.turn_rate_rad_s,
-    )
-    emulator.poll(world.t_ns)
-
-
-def emulator_command(emulator: Any) -> tuple[float, float] | None:
-    return emulator.wheel_command()
+    return config.sim.can_poll_hz
 
 
 # -- scripted drive -------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import queue
 import sys
 import threading
@@ -17,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import msgspec
 
 from tileloc.runtime.config import Config
 from tileloc.runtime.keys import key
@@ -73,6 +76,23 @@ class FastResult:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+def private_virtual_bus(config: Config) -> Config:
+    """On python-can's in-process `virtual` interface, a channel name of this run's own.
+
+    Virtual channels are process-global: two runs in one process (tests, benchmarks) on
+    `vcan0` would hear each other's frames. The name changes nothing else.
+    """
+    if config.can.interface != "virtual":
+        return config
+    global _RUNS
+    _RUNS += 1
+    can_cfg = msgspec.structs.replace(config.can, channel=f"tileloc-fast-{os.getpid()}-{_RUNS}")
+    return msgspec.structs.replace(config, can=can_cfg)
+
+
+_RUNS = 0
+
+
 def build_lockstep(config: Config, names: list[Any]) -> tuple[Lockstep, dict[str, Any]]:
     """A Lockstep with the nodes (registered names or Node classes) added, the sim node woken at its exact event times."""
     ls = Lockstep(config)
@@ -102,6 +122,7 @@ def run_fast(
     notes: list[str] = []
     if names is None:
         names, notes = node_set(config)
+    config = private_virtual_bus(config)
     ls, hosts = build_lockstep(config, names)
     writer = None
     if record:
