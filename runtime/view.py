@@ -316,7 +316,8 @@ PAGE = r"""<!doctype html>
   .panel h2 { margin: 0 0 6px; font-size: 12px; text-transform: uppercase; letter-spacing: .06em; color: #8ea0b3; }
   canvas { width: 100%; display: block; background: #0f1114; border-radius: 4px; }
   table { width: 100%; border-collapse: collapse; font-variant-numeric: tabular-nums; }
-  td, th { padding: 2px 4px; text-align: left; border-bottom: 1px solid #2a3038; }
+  td, th { padding: 2px 4px; text-align: left; border-bottom: 1px solid #2a3038; white-space: nowrap; }
+  td:nth-child(4) { white-space: normal; }
   .ok { color: #7bd88f; } .bad { color: #ff7272; } .warn { color: #f2c14e; }
   .legend span { margin-right: 12px; white-space: nowrap; }
   .sw { display: inline-block; width: 10px; height: 10px; border-radius: 2px; margin-right: 4px; vertical-align: -1px; }
@@ -389,8 +390,10 @@ function drawFloor(s, layers) {
     tr.forEach((q, i) => i ? g.lineTo(X(q[0]), Y(q[1])) : g.moveTo(X(q[0]), Y(q[1])));
     g.stroke();
   };
-  trail("sim/truth", "rgba(76,217,100,0.7)");
-  trail("state/estimate", "rgba(74,163,255,0.7)");
+  trail("sim/truth", "rgba(47,191,79,0.85)");
+  // The point estimate as dots: when it is ambiguous it jumps between boxes, and lines would draw spokes.
+  g.fillStyle = "rgba(74,163,255,0.6)";
+  for (const q of s.trails["state/estimate"] || []) g.fillRect(X(q[0]) - 1, Y(q[1]) - 1, 2, 2);
   const e = s.latest["state/estimate"];
   if (e) {
     g.lineWidth = 1.5;
