@@ -59,8 +59,10 @@ When no box survives (more than q inconsistent observations in the window), the 
 consistent with it ("relocks" counter). It never returns an unbounded set; the status says when the
 set is not a tracking estimate.
 
-Status: "lost" as above; "tracking" when the hull of all boxes is within ``tracking_max_width_tiles``
-in position and π/4 in heading (one lattice cell, one rotation branch); otherwise "ambiguous".
+Status: "lost" as above; "tracking" when the hull of the most supported boxes is within
+``tracking_max_width_tiles`` in position and π/4 in heading (one lattice cell, one rotation
+branch); otherwise "ambiguous". The reported hull covers all boxes (the guaranteed set), including
+the less supported fall-backs kept by the q-relaxation.
 
 What a floor of identical tiles can and cannot tell
 ---------------------------------------------------
@@ -468,12 +470,19 @@ class Localizer:
         hull = best
         for i in order[1:]:
             hull = box_hull(hull, align_heading(best, self._boxes[i]))
+        # Status from the most supported boxes: the less supported ones are the q-relaxation's
+        # fall-backs (e.g. the prior kept in case the first view was wrong), still in the hull.
+        top_skips = self._masks[order[0]].bit_count()
+        top = best
+        for i in order[1:]:
+            if self._masks[i].bit_count() == top_skips:
+                top = box_hull(top, align_heading(best, self._boxes[i]))
         if self._lost:
             status = "lost"
         elif (
-            hull[1] - hull[0] <= p.tracking_max_width_tiles
-            and hull[3] - hull[2] <= p.tracking_max_width_tiles
-            and hull[5] - hull[4] <= QUARTER_PI_LO
+            top[1] - top[0] <= p.tracking_max_width_tiles
+            and top[3] - top[2] <= p.tracking_max_width_tiles
+            and top[5] - top[4] <= QUARTER_PI_LO
         ):
             status = "tracking"
         else:
