@@ -105,11 +105,18 @@ if ((live)); then
     chown -R root:tileloc "$etc"
 fi
 
-# Read can.channel and can.bitrate through tileloc's own config loader (validated, defaults applied).
-read -r channel bitrate < <("$tileloc" config --config "$etc/config.yaml" | python3 -c '
-import sys, yaml
-can = yaml.safe_load(sys.stdin)["can"]
-print(can["channel"], can["bitrate"])')
+# Read can.channel and can.bitrate through tileloc's own config loader (validated, defaults applied),
+# with the interpreter tileloc is installed in (the venv's; the system python3 with --no-venv).
+py="$prefix/venv/bin/python"
+[[ -x "$py" ]] || py="$(command -v python3)"
+read -r channel bitrate < <("$py" -c 'import sys
+from tileloc.runtime.config import load_config
+can = load_config(sys.argv[1]).can
+print(can.channel, can.bitrate)' "$etc/config.yaml")
+if [[ -z "${bitrate:-}" ]]; then
+    echo "install.sh: cannot read can.channel/can.bitrate from $etc/config.yaml" >&2
+    exit 1
+fi
 if [[ ! "$channel" =~ ^[A-Za-z0-9_.-]+$ ]]; then
     echo "install.sh: can.channel $channel is not an interface name" >&2
     exit 1
