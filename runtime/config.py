@@ -193,7 +193,7 @@ class SimConfig(Section):
     drive: Literal["auto", "controller", "scripted"] = "auto"
     truth_hz: Pos = 100.0
     # How often the sim node serves the CAN emulator (answers SDOs, sends SBG frames).
-    can_poll_hz: Pos = 500.0
+    can_poll_hz: Pos = 200.0
     # Saturn drive train: first-order motor lag, wheel acceleration limit, and ground slip
     # (ground speed = wheel speed × (1 − s), s wandering in [0, odometry.slip] with this time scale).
     motor_tau_s: NonNeg = 0.08

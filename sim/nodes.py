@@ -19,6 +19,7 @@ interpolation for the estimates of that frame.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 from collections.abc import Callable
 from typing import Any
@@ -220,6 +221,10 @@ def make_emulator(config: Config, world: World) -> Any:
 
     from tileloc.sim.can_emulator import SaturnCanEmulator
 
+    # canopen's SDO server logs every transfer at INFO: hundreds of lines a second, and the time
+    # to format them. The emulator's own counters say what happened.
+    server_log = logging.getLogger("canopen.sdo.server")
+    server_log.setLevel(max(server_log.getEffectiveLevel(), logging.WARNING))
     c = config.can
     bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
     return SaturnCanEmulator(bus, config, SaturnPlant(world), step_plant=False, start_ns=world.t_ns)

@@ -93,6 +93,19 @@ def private_virtual_bus(config: Config) -> Config:
 _RUNS = 0
 
 
+def local_bus(config: Config) -> Config:
+    """Real time: `virtual` cannot cross processes, so the sim uses the `tileloc_local` bus.
+
+    Any other interface (socketcan on vcan0, say) is kept as configured.
+    """
+    if config.can.interface != "virtual":
+        return config
+    can_cfg = msgspec.structs.replace(
+        config.can, interface="tileloc_local", channel=f"sim-{config.robot.id}-{os.getpid()}"
+    )
+    return msgspec.structs.replace(config, can=can_cfg)
+
+
 def build_lockstep(config: Config, names: list[Any]) -> tuple[Lockstep, dict[str, Any]]:
     """A Lockstep with the nodes (registered names or Node classes) added, the sim node woken at its exact event times."""
     ls = Lockstep(config)
@@ -212,6 +225,7 @@ def run_realtime(
     progress: Progress | None = None,
     verbose: int = 0,
     names: list[str] | None = None,
+    startup_timeout_s: float = 60.0,
 ) -> int:
     """Every node its own process under the Supervisor (which hosts the router), for duration_s."""
     from tileloc.runtime.supervisor import Supervisor
@@ -222,6 +236,7 @@ def run_realtime(
         names, notes = node_set(config)
     for note in notes:
         print(f"tileloc sim: {note}", file=sys.stderr)
+    config = local_bus(config)
 
     async def main() -> int:
         sup = Supervisor(config, names, verbose=verbose)
@@ -229,12 +244,28 @@ def run_realtime(
         recorder = None
         bus = None
         try:
+            session = await asyncio.to_thread(open_session, config.zenoh, "client", 30.0)
+            bus = ZenohBus(session)
             if record:
-                session = await asyncio.to_thread(open_session, config.zenoh, "client", 30.0)
-                bus = ZenohBus(session)
                 recorder = ZenohRecorder(
                     bus, config.robot.id, record, image_every=image_every, image_format=image_format
                 )
+            # The run starts when every node says it is alive (process start-up takes seconds).
+            alive: set[str] = set()
+            bus.subscribe(key(config.robot.id, "health/*"), lambda k, _p: alive.add(k.rpartition("/")[2]))
+            wait0 = time.monotonic()
+            while not set(names) <= alive and time.monotonic() - wait0 < startup_timeout_s:
+                if sup_task.done():
+                    return sup_task.result() or 1
+                await asyncio.sleep(0.1)
+            missing = sorted(set(names) - alive)
+            if missing:
+                print(
+                    f"tileloc sim: no health from {', '.join(missing)} after {startup_timeout_s:.0f} s",
+                    file=sys.stderr,
+                )
+                return 1
+            log.info("all nodes up after %.1f s", time.monotonic() - wait0)
             t0 = time.monotonic()
             duration_s = config.sim.duration_s
             while (elapsed := time.monotonic() - t0) < duration_s:

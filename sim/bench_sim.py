@@ -1,0 +1,67 @@
+"""`tileloc bench sim`: real-time factor of `tileloc sim --fast` at 640×480, 30 fps.
+
+Two figures, so a slow run can be placed: the whole node set (sim, can, localizer, controller,
+as `tileloc sim --fast` runs it), and the simulator alone (world, camera, CAN emulator and driver,
+scripted drive: no vision, no localizer). The machine is shared, so CPU time is reported beside
+wall time; the real-time factor is simulated seconds per wall second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from typing import Any
+
+from tileloc.runtime.bench import Bench
+
+
+def _one(config: Any, names: list[str] | None) -> dict[str, Any]:
+    from tileloc.sim.run import run_fast
+
+    cpu0 = time.process_time()
+    result = run_fast(config, names=names)
+    cpu_s = time.process_time() - cpu0
+    return {
+        "nodes": ",".join(result.nodes),
+        "sim_s": result.sim_s,
+        "wall_s": round(result.wall_s, 3),
+        "cpu_s": round(cpu_s, 3),
+        "real_time_factor": round(result.real_time_factor, 2),
+        "cpu_real_time_factor": round(result.sim_s / cpu_s, 2) if cpu_s > 0 else None,
+        "frames": result.frames,
+        "ms_per_frame_wall": round(1e3 * result.wall_s / max(result.frames, 1), 2),
+    }
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
+    from tileloc.sim.run import node_set
+    from tileloc.sim.scenario import sim_config
+
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    duration_s = args.duration if args.duration else (10.0 if args.quick else 60.0)
+    overrides = ["camera.width=640", "camera.height=480", "camera.fps=30"]
+    config = sim_config(args.scenario, None, overrides, duration_s=duration_s, seed=args.seed)
+    full_names, notes = node_set(config)
+    figures: dict[str, Any] = {"scenario": args.scenario, "duration_s": duration_s, "notes": "; ".join(notes)}
+    figures["full"] = _one(config, full_names)
+    sim_only = ["sim", "can", "drive"] if config.sim.sensors == "can" else ["sim", "drive"]
+    figures["sim_only"] = _one(config, sim_only)
+    figures["real_time_factor"] = figures["full"]["real_time_factor"]
+    figures["target"] = ">= 10"
+    return figures
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="default", help="scenario preset or file (default: default)")
+    p.add_argument(
+        "--duration", type=float, default=None, help="simulated seconds per run (default 60, --quick 10)"
+    )
+    # Also accepted after the name (`tileloc bench sim --quick`), where the bench runner passes them on.
+    p.add_argument("--quick", action="store_true", default=argparse.SUPPRESS, help="10 s runs")
+    p.add_argument("--seed", type=int, default=argparse.SUPPRESS, help="random seed")
+
+
+BENCH = Bench(
+    help="real-time factor of the fast simulator at 640x480, 30 fps", run=_run, add_arguments=_add_arguments
+)

@@ -1,0 +1,116 @@
+"""python-can interface `tileloc_local`: a CAN bus between processes of one machine, no kernel module.
+
+Why: `tileloc sim` in real time runs the CAN driver and the Saturn emulator in different processes.
+python-can's `virtual` bus is in-process only, `udp_multicast` leaves the host (the driver refuses
+it), and `vcan0` needs the vcan kernel module and root (absent in containers and CI). This bus is
+a directory of Unix datagram sockets, `$XDG_RUNTIME_DIR` or /tmp, `tileloc-can-<uid>/<channel>/`:
+each bus binds one socket there (mode 0700 directory: other users cannot inject frames) and sends
+every frame to every other socket, like a broadcast medium. Frames are not echoed to the sender
+(like socketcan without `receive_own_messages`). With vcan0 available, prefer socketcan.
+
+Registered as `[project.entry-points."can.interface"] tileloc_local`, so
+`can.Bus(interface="tileloc_local", channel="sim0")` works in any process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import os
+import select
+import socket
+import struct
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+# arbitration id, flags, dlc, 8 data bytes, sender timestamp
+_FRAME = struct.Struct("<IBB8sd")
+_EXT, _RTR, _ERR = 1, 2, 4
+_PEER_REFRESH_S = 0.2
+_ids = itertools.count()
+
+
+def bus_dir(channel: str) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in channel) or "default"
+    base = Path(os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()) / f"tileloc-can-{os.getuid()}"
+    base.mkdir(mode=0o700, exist_ok=True)
+    d = base / safe
+    d.mkdir(mode=0o700, exist_ok=True)
+    return d
+
+
+class LocalCanBus(can.BusABC):
+    """One node on a `tileloc_local` channel (see module docstring)."""
+
+    def __init__(self, channel: Any = "default", **kwargs: Any) -> None:
+        self.channel_info = f"tileloc_local:{channel}"
+        self._dir = bus_dir(str(channel))
+        self._path = self._dir / f"{os.getpid()}-{next(_ids)}.sock"
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._sock.bind(str(self._path))
+        self._sock.setblocking(False)
+        self._peers: list[str] = []
+        self._peers_at = 0.0
+        super().__init__(channel=channel, **kwargs)
+
+    def _refresh_peers(self) -> None:
+        now = time.monotonic()
+        if now - self._peers_at < _PEER_REFRESH_S:
+            return
+        self._peers_at = now
+        own = self._path.name
+        self._peers = [str(p) for p in self._dir.glob("*.sock") if p.name != own]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        flags = (_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
+        flags |= _ERR if msg.is_error_frame else 0
+        data = bytes(msg.data)
+        frame = _FRAME.pack(msg.arbitration_id, flags, len(data), data.ljust(8, b"\0"), time.time())
+        self._refresh_peers()
+        for peer in list(self._peers):
+            try:
+                self._sock.sendto(frame, peer)
+            except (ConnectionRefusedError, FileNotFoundError):
+                # A bus that died without shutdown() leaves its socket file: forget and remove it.
+                self._peers.remove(peer)
+                with contextlib.suppress(OSError):
+                    os.unlink(peer)
+            except BlockingIOError:
+                pass  # that receiver is full: drop the frame for it, as a real bus would lose it
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            raw = self._sock.recv(64)
+        except BlockingIOError:
+            if timeout == 0:
+                return None, False
+            ready, _, _ = select.select([self._sock], [], [], timeout)
+            if not ready:
+                return None, False
+            try:
+                raw = self._sock.recv(64)
+            except BlockingIOError:
+                return None, False
+        arb, flags, dlc, data, _sent = _FRAME.unpack(raw)
+        msg = can.Message(
+            timestamp=time.time(),
+            arbitration_id=arb,
+            is_extended_id=bool(flags & _EXT),
+            is_remote_frame=bool(flags & _RTR),
+            is_error_frame=bool(flags & _ERR),
+            dlc=dlc,
+            data=data[:dlc],
+            channel=self.channel_info,
+        )
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        with contextlib.suppress(OSError):
+            self._sock.close()
+        with contextlib.suppress(OSError):
+            self._path.unlink()
