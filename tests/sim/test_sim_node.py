@@ -1,0 +1,48 @@
+"""The sim node on the lockstep executor: exact cadences, truth at every frame, and both sensor paths."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from tileloc.sim.run import build_lockstep, private_virtual_bus
+from tileloc.sim.scenario import sim_config
+
+NS = 1_000_000_000
+
+
+def _collect(names: list[str], sets: list[str], seconds: float = 1.0) -> dict[str, list[tuple[int, Any]]]:
+    config = private_virtual_bus(sim_config("default", overrides=["camera.noise_std=0", *sets]))
+    ls, _ = build_lockstep(config, names)
+    seen: dict[str, list[tuple[int, Any]]] = {}
+    ls.tap(lambda path, msg, _p, _e, t: seen.setdefault(path, []).append((t, msg)))
+    ls.run_for(seconds)
+    ls.stop()
+    return seen
+
+
+def test_direct_mode_cadences_and_truth_at_frames() -> None:
+    seen = _collect(["sim", "drive"], ["sim.sensors=direct"])
+    frames = seen["camera/image"]
+    assert [m.stamp_ns for _, m in frames] == [round(k * NS / 30) for k in range(1, 31)]
+    assert all(t == m.stamp_ns for t, m in frames)  # published at its own stamp: no sim latency
+    assert all(m.pixels.shape == (480, 640) for _, m in frames)
+    assert len(seen["sensors/compass"]) == 50 and len(seen["sensors/odometry"]) == 50
+    truth_stamps = {m.stamp_ns for _, m in seen["sim/truth"]}
+    assert {m.stamp_ns for _, m in frames} <= truth_stamps
+    assert len(truth_stamps) == len(seen["sim/truth"])  # one truth per instant
+    first, last = seen["sim/truth"][0][1], seen["sim/truth"][-1][1]
+    assert abs(last.x_m - first.x_m) + abs(last.y_m - first.y_m) > 0.01  # the scripted drive moved it
+
+
+def test_can_mode_sensors_come_from_the_driver_and_commands_reach_the_wheels() -> None:
+    seen = _collect(["sim", "can", "drive"], [], seconds=2.0)
+    assert "sensors/compass" in seen and "sensors/odometry" in seen
+    assert len(seen["sensors/compass"]) > 50
+    moving = [m for _, m in seen["sensors/odometry"] if m.speed_m_s > 0.02]
+    assert moving, "wheel commands did not reach the simulated wheels over CAN"
+    truth = [m for _, m in seen["sim/truth"]]
+    assert abs(truth[-1].x_m - truth[0].x_m) + abs(truth[-1].y_m - truth[0].y_m) > 0.01
+    # The compass reading follows the true heading (bias and noise aside).
+    c = seen["sensors/compass"][-1][1]
+    nearest = min(truth, key=lambda m: abs(m.stamp_ns - c.stamp_ns))
+    assert abs(c.heading_rad - nearest.heading_rad) < 0.05
