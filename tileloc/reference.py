@@ -20,12 +20,52 @@ same constraints with codac's own machinery, independently of that code, so the 
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any, TypeVar
 
-import codac
+# codac's interval library switches the thread's FPU rounding mode to upward when it is imported
+# and relies on it staying so; left alone, every later float operation of the process (json
+# parsing, vision, the localizer's own code) would run rounded upward and differ from a process
+# without codac. So: import codac, remember its mode, give the process back its own mode, and put
+# codac's mode in place only while a function of this module runs.
+_libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+_process_mode = _libm.fegetround()
+import codac  # noqa: E402
+
+_codac_mode = _libm.fegetround()
+_libm.fesetround(_process_mode)
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+@contextmanager
+def codac_rounding() -> Iterator[None]:
+    """Run a block in codac's rounding mode, then restore the caller's."""
+    saved = _libm.fegetround()
+    _libm.fesetround(_codac_mode)
+    try:
+        yield
+    finally:
+        _libm.fesetround(saved)
+
+
+def _with_codac_rounding(fn: _F) -> _F:
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with codac_rounding():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
 
 #: π as a codac interval enclosure (codac.PI is the float math.pi, slightly below π).
-PI_IV = codac.Interval(math.pi, math.nextafter(math.pi, math.inf))
+with codac_rounding():
+    PI_IV = codac.Interval(math.pi, math.nextafter(math.pi, math.inf))
 
 Interval = tuple[float, float]
 Box = tuple[Interval, Interval, Interval]
@@ -52,6 +92,7 @@ def _rot_quarter_iv(j: int, y1: codac.Interval, y2: codac.Interval) -> tuple[cod
     return y2, -y1
 
 
+@_with_codac_rounding
 def equivalence_contractor(y_box: Box) -> codac.CtcUnion:
     """codac contractor on x for {x : ∃ y ∈ [y], x ~ y} (tile-math.md, corrected), see module doc."""
     y = _iv(y_box)
@@ -72,6 +113,7 @@ def equivalence_contractor(y_box: Box) -> codac.CtcUnion:
     return codac.CtcUnion(*ctcs)
 
 
+@_with_codac_rounding
 def original_contractor(y_box: Box) -> codac.CtcUnion:
     """The original report's relation as a codac contractor (kept to show why it fails)."""
     y = _iv(y_box)
@@ -93,6 +135,7 @@ def original_contractor(y_box: Box) -> codac.CtcUnion:
     )
 
 
+@_with_codac_rounding
 def contract(ctc: codac.CtcUnion, box: Box) -> Box | None:
     """Apply a codac contractor to a box; None if empty."""
     v = _iv(box)
@@ -100,6 +143,7 @@ def contract(ctc: codac.CtcUnion, box: Box) -> Box | None:
     return _box(v)
 
 
+@_with_codac_rounding
 def pave_equivalence(prior: Box, y_box: Box, eps: float) -> list[Box]:
     """Outer paving (codac.pave) of {x ∈ prior : ∃ y ∈ [y], x ~ y} as a list of leaf boxes."""
     paving = codac.pave(_iv(prior), equivalence_contractor(y_box), eps)
@@ -111,6 +155,7 @@ def pave_equivalence(prior: Box, y_box: Box, eps: float) -> list[Box]:
     return out
 
 
+@_with_codac_rounding
 def codac_step(
     box: Box,
     speed_m_s: Interval,

@@ -246,3 +246,13 @@ def test_prediction_encloses_the_motion(x0, widths, fracs, u1, b1, u2, b2, dt, p
     for f, a, c in pieces:
         x = _arc(x, (u1 + (2 * a - 1) * b1) / size_m, u2 + (2 * c - 1) * b2, dt * (f + 0.01) / total)
     assert box_contains_pose(out, *x, tol=1e-9)
+
+
+def test_codac_leaves_the_process_rounding_mode_alone():
+    """codac switches the FPU to round-upward on import; tileloc.reference gives the process its
+    mode back, so floats parse and compute the same with or without codac loaded."""
+    b = ((0.1, 0.2), (0.3, 0.4), (0.0, 0.1))
+    contract(equivalence_contractor(b), ((0.0, 1.0), (0.0, 1.0), (-1.0, 1.0)))
+    assert float("0.3") == 3 / 10 and repr(float("0.3")) == "0.3"
+    one, three = float("1"), float("3")
+    assert one / three == 0.3333333333333333  # round to nearest (upward would give ...37)
