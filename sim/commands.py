@@ -18,7 +18,11 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         "--scenario", default=None, metavar="NAME|FILE", help="preset (default, seed, harsh) or YAML file"
     )
     p.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="simulated seconds (sim.duration_s)"
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds to run (--fast: default sim.duration_s; real time: until Ctrl-C)",
     )
     p.add_argument("--seed", type=int, default=None, help="random seed (sim.seed)")
     p.add_argument("--record", default=None, metavar="FILE.mcap", help="record every key, truth included")
@@ -69,8 +73,15 @@ def _run_sim(args: argparse.Namespace) -> int:
         figures["real_time_factor"] = round(result.real_time_factor, 2)
         figures["nodes"] = ",".join(result.nodes)
     else:
+        # Real time is interactive: without --duration it runs until Ctrl-C.
         rc = run_realtime(
-            config, args.record, progress=progress, verbose=args.verbose, names=names, **rec_kwargs
+            config,
+            args.record,
+            progress=progress,
+            verbose=args.verbose,
+            names=names,
+            duration_s=args.duration,
+            **rec_kwargs,
         )
         if rc:
             return rc

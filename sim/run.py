@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import os
 import queue
 import sys
@@ -226,8 +227,12 @@ def run_realtime(
     verbose: int = 0,
     names: list[str] | None = None,
     startup_timeout_s: float = 60.0,
+    duration_s: float | None = None,
 ) -> int:
-    """Every node its own process under the Supervisor (which hosts the router), for duration_s."""
+    """Every node its own process under the Supervisor (which hosts the router).
+
+    Runs for `duration_s` from the moment every node reported health, or until Ctrl-C (None).
+    """
     from tileloc.runtime.supervisor import Supervisor
     from tileloc.runtime.zenoh_session import ZenohBus, open_session
 
@@ -267,13 +272,14 @@ def run_realtime(
                 return 1
             log.info("all nodes up after %.1f s", time.monotonic() - wait0)
             t0 = time.monotonic()
-            duration_s = config.sim.duration_s
-            while (elapsed := time.monotonic() - t0) < duration_s:
-                if sup_task.done():
-                    return sup_task.result() or 1
-                await asyncio.sleep(min(1.0, duration_s - elapsed))
+            end_s = math.inf if duration_s is None else duration_s
+            while (elapsed := time.monotonic() - t0) < end_s:
+                if sup_task.done():  # Ctrl-C / SIGTERM: the supervisor stopped the nodes
+                    return int(sup_task.result() or 0)
+                await asyncio.sleep(min(1.0, end_s - elapsed))
                 if progress is not None:
-                    progress(min(time.monotonic() - t0, duration_s), duration_s, time.monotonic() - t0)
+                    now_s = min(time.monotonic() - t0, end_s)
+                    progress(now_s, end_s, now_s)
         finally:
             if recorder is not None:
                 recorder.close()
@@ -289,7 +295,8 @@ def run_realtime(
 def print_progress(sim_s: float, duration_s: float, wall_s: float) -> None:
     rtf = sim_s / wall_s if wall_s > 0 else float("inf")
     print(
-        f"\rsim {sim_s:7.1f} / {duration_s:.0f} s   ×{rtf:5.1f} real time",
+        f"\rsim {sim_s:7.1f} s {'until Ctrl-C' if math.isinf(duration_s) else f'/ {duration_s:.0f} s'}"
+        f"   ×{rtf:5.1f} real time",
         end="",
         file=sys.stderr,
         flush=True,
