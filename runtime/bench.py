@@ -56,12 +56,20 @@ def _run(args: argparse.Namespace) -> int:
         print(f"tileloc bench: name one benchmark: {known}")
         return 2 if args.name else 0
     bench: Bench = benches[args.name].load()
-    parser = argparse.ArgumentParser(prog=f"tileloc bench {args.name}")
+    # The common options may also come after the name (`tileloc bench vision --json`).
+    parser = argparse.ArgumentParser(prog=f"tileloc bench {args.name}", argument_default=argparse.SUPPRESS)
     bench.add_arguments(parser)
+    known = {a.dest for a in parser._actions}
+    if "json" not in known:
+        parser.add_argument("--json", action="store_true")
+    if "seed" not in known:
+        parser.add_argument("--seed", type=int)
+    if "quick" not in known:
+        parser.add_argument("--quick", action="store_true")
     own = parser.parse_args(args.extra)
     merged = argparse.Namespace(**{**vars(args), **vars(own)})
     figures = bench.run(merged)
-    print(json.dumps(figures) if args.json else format_table(figures))
+    print(json.dumps(figures) if merged.json else format_table(figures))
     return 0
 
 

@@ -2,13 +2,12 @@
 
 from importlib.metadata import entry_points
 
-import numpy as np
 import pytest
 from nodes_for_tests import Relay, Talker
+from payloads import example
 
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import load_config
-from tileloc.runtime.keys import message_type
 from tileloc.runtime.lockstep import NS, Lockstep
 from tileloc.runtime.node import Node, resolve_node
 
@@ -63,39 +62,6 @@ def test_handler_exceptions_are_counted_and_the_node_goes_on() -> None:
     ls.run_for(0.01)
     assert host.node.ok == 2
     assert host.rejected == {"sensors/compass:handler": 2}
-
-
-def example(path: str, stamp_ns: int):
-    """A valid message for each key type, for the good-after-garbage check."""
-    t = message_type(path)
-    box = ((0.0, 0.1), (0.0, 0.1), (0.0, 0.1))
-    samples = {
-        m.Compass: lambda: m.Compass(stamp_ns=stamp_ns, heading_rad=0.1, accuracy_rad=0.02),
-        m.Odometry: lambda: m.Odometry(
-            stamp_ns=stamp_ns, v_left_m_s=0.1, v_right_m_s=0.1, speed_m_s=0.1, turn_rate_rad_s=0.0
-        ),
-        m.WheelCommand: lambda: m.WheelCommand(stamp_ns=stamp_ns, left_m_s=0.1, right_m_s=0.1),
-        m.Estop: lambda: m.Estop(stamp_ns=stamp_ns, stop=False),
-        m.Observation: lambda: m.Observation(
-            stamp_ns=stamp_ns, image_stamp_ns=stamp_ns, y=(0.0, 0.0, 0.0), bound=(0.01, 0.01, 0.01)
-        ),
-        m.Estimate: lambda: m.Estimate(
-            stamp_ns=stamp_ns,
-            status="tracking",
-            hypotheses=[m.Hypothesis(box=box, support=1)],
-            hull=box,
-            x_m=0.05,
-            y_m=0.05,
-            heading_rad=0.05,
-        ),
-        m.Setpoint: lambda: m.Setpoint(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0, speed_m_s=0, t_s=0),
-        m.Truth: lambda: m.Truth(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0),
-        m.Health: lambda: m.Health(stamp_ns=stamp_ns, node="x"),
-        m.Image: lambda: m.Image(
-            m.ImageHeader(stamp_ns=stamp_ns, width=64, height=48), np.full((48, 64), 128, np.uint8)
-        ),
-    }
-    return samples[t]()
 
 
 GARBAGE = [

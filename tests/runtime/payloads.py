@@ -1,0 +1,103 @@
+"""Payloads for tests: a valid example message per key, and hypothesis strategies for garbage."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+from hypothesis import strategies as st
+
+from tileloc.runtime import messages as m
+from tileloc.runtime.keys import message_type
+
+
+def example(path: str, stamp_ns: int):
+    """A valid message for each key type, for the good-after-garbage check."""
+    t = message_type(path)
+    box = ((0.0, 0.1), (0.0, 0.1), (0.0, 0.1))
+    samples = {
+        m.Compass: lambda: m.Compass(stamp_ns=stamp_ns, heading_rad=0.1, accuracy_rad=0.02),
+        m.Odometry: lambda: m.Odometry(
+            stamp_ns=stamp_ns, v_left_m_s=0.1, v_right_m_s=0.1, speed_m_s=0.1, turn_rate_rad_s=0.0
+        ),
+        m.WheelCommand: lambda: m.WheelCommand(stamp_ns=stamp_ns, left_m_s=0.1, right_m_s=0.1),
+        m.Estop: lambda: m.Estop(stamp_ns=stamp_ns, stop=False),
+        m.Observation: lambda: m.Observation(
+            stamp_ns=stamp_ns, image_stamp_ns=stamp_ns, y=(0.0, 0.0, 0.0), bound=(0.01, 0.01, 0.01)
+        ),
+        m.Estimate: lambda: m.Estimate(
+            stamp_ns=stamp_ns,
+            status="tracking",
+            hypotheses=[m.Hypothesis(box=box, support=1)],
+            hull=box,
+            x_m=0.05,
+            y_m=0.05,
+            heading_rad=0.05,
+        ),
+        m.Setpoint: lambda: m.Setpoint(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0, speed_m_s=0, t_s=0),
+        m.Truth: lambda: m.Truth(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0),
+        m.Health: lambda: m.Health(stamp_ns=stamp_ns, node="x"),
+        m.Image: lambda: m.Image(
+            m.ImageHeader(stamp_ns=stamp_ns, width=64, height=48), np.full((48, 64), 128, np.uint8)
+        ),
+    }
+    return samples[t]()
+
+
+ALPHABET = "abcxyz_é\u2603"  # a fixed alphabet: st.text() builds a Unicode charmap, seconds per process
+json_scalars = (
+    st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(ALPHABET, max_size=12)
+)
+json_values = st.recursive(
+    json_scalars,
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(ALPHABET, max_size=6), c, max_size=3),
+    max_leaves=6,
+)
+
+
+def _json(v: object) -> bytes:
+    try:
+        return msgspec.json.encode(v)
+    except (TypeError, ValueError, OverflowError):
+        return b"null"
+
+
+def garbage(path: str) -> st.SearchStrategy[bytes]:
+    """Bad payloads for `path`: random bytes, truncated or retyped JSON, NaN/inf, huge arrays,
+    and for images wrong sizes and huge headers."""
+    good = m.encode(example(path, 1))[0]
+    fields = list(msgspec.json.decode(good).keys()) if good[:1] == b"{" else []
+
+    @st.composite
+    def retyped(draw) -> bytes:
+        obj = msgspec.json.decode(good)
+        for name in draw(st.lists(st.sampled_from(fields), min_size=1, max_size=3)):
+            obj[name] = draw(json_values)
+        return _json(obj)
+
+    @st.composite
+    def non_finite(draw) -> bytes:
+        name = draw(st.sampled_from(fields))
+        token = draw(st.sampled_from([b"NaN", b"Infinity", b"-1e999", b"1e999"]))
+        obj = msgspec.json.decode(good)
+        obj[name] = "@@"
+        return _json(obj).replace(b'"@@"', token)
+
+    strategies = [
+        st.binary(max_size=512),
+        st.integers(0, max(len(good) - 1, 0)).map(lambda n: good[:n]),
+        st.integers(1000, 200_000).map(lambda n: b'{"stamp_ns": 1, "hypotheses": [' + b"1," * n + b"1]}"),
+    ]
+    if fields:
+        strategies += [retyped(), non_finite()]
+    if message_type(path) is m.Image:
+
+        @st.composite
+        def image(draw) -> bytes:
+            w = draw(st.integers(-5, 20000))
+            h = draw(st.integers(-5, 20000))
+            n = draw(st.integers(0, 5000))
+            header = _json({"stamp_ns": 1, "width": w, "height": h, "encoding": "mono8"})
+            return len(header).to_bytes(4, "little") + header + b"\x80" * n
+
+        strategies.append(image())
+    return st.one_of(strategies)
