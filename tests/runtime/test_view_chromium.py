@@ -13,6 +13,7 @@ import sys
 import time
 import urllib.request
 from collections.abc import Iterator
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import cv2
@@ -177,3 +178,49 @@ def test_view_plays_a_recording(tmp_path: Path) -> None:
     assert state["counts"] == {"sim/truth": 20, "state/estimate": 20, "state/observation": 20}
     assert state["latest"]["sim/truth"]["x_m"] == pytest.approx(1.19)
     assert len(state["trails"]["state/estimate"]) == 20
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium missing: run .ci/deploy-deps.sh")
+@pytest.mark.skipif(
+    "sim" not in {ep.name for ep in entry_points(group="tileloc.commands")}, reason="needs `tileloc sim`"
+)
+def test_page_draws_a_running_sim(tmp_path: Path) -> None:
+    """The same page against the real `tileloc sim` (every node its own process), not a stand-in."""
+    port = _free_port()
+    rid = f"simview{port}"
+    zen = [f"--set=zenoh.router_listen=[tcp/127.0.0.1:{port}]", f"--set=zenoh.connect=[tcp/127.0.0.1:{port}]"]
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tileloc.runtime.cli",
+            "sim",
+            "--duration=60",
+            "--quiet",
+            *zen,
+            f"--set=robot.id={rid}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    view, url = _start_view(
+        f"--set=zenoh.connect=[tcp/127.0.0.1:{port}]", f"--set=robot.id={rid}", "--wait=30"
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            state = json.loads(urllib.request.urlopen(url + "state", timeout=5).read())
+            if state["image_seq"] > 0 and {"sim/truth", "state/estimate", "state/observation"} <= set(
+                state["latest"]
+            ):
+                break
+            time.sleep(0.5)
+        dom = _chromium(url, tmp_path, "--dump-dom")
+        body = re.search(r'<body data-frames="(\d+)" data-layers="([^"]*)"', dom.stdout)
+        assert body is not None and int(body.group(1)) >= 2, dom.stdout[:2000]
+        assert {"grid", "path", "truth", "estimate", "image", "grid-overlay"} <= set(body.group(2).split(","))
+    finally:
+        _stop(view)
+        sim.terminate()
+        sim.wait(30)
