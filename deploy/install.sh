@@ -77,7 +77,8 @@ install -d -m 0750 "$etc" "$etc/zenoh"
 if [[ -n "$config" ]]; then
     install -m 0640 "$config" "$etc/config.yaml"
 elif [[ ! -f "$etc/config.yaml" ]]; then
-    "$tileloc" config --set can.interface=socketcan --set can.channel=can0 > "$etc/config.yaml"
+    "$tileloc" config --set can.interface=socketcan --set can.channel=can0 \
+        --set localizer.state_file=/var/lib/tileloc/localizer.state > "$etc/config.yaml"
     chmod 0640 "$etc/config.yaml"
 fi
 install -m 0640 "$here/zenoh/robot.json5" "$here/zenoh/laptop.json5" "$etc/zenoh/"
