@@ -461,6 +461,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inject a fault T s after start: silent=front,back,compass | error_frame_hz=N | "
                         "error_class=0x40 | corrupt_fraction=F | delay_s=S | clear")  # fmt: skip
     p.add_argument("--log", metavar="FILE", help="write every received motor command as JSON lines at exit")
+    p.add_argument("--control-stdin", action="store_true",
+                   help="read faults from stdin, one KEY=VALUE a line (e.g. silent=back, clear=), applied at once")  # fmt: skip
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -487,6 +489,15 @@ def _run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     faults = sorted(args.fault)
     t0 = time.monotonic()
+    pending: deque[str] = deque()
+    if args.control_stdin:
+        import threading
+
+        def read_stdin() -> None:
+            for line in sys.stdin:
+                pending.append(line.strip())
+
+        threading.Thread(target=read_stdin, daemon=True).start()
     print(json.dumps({"event": "ready", "interface": args.interface, "channel": channel}), flush=True)
 
     def stop() -> bool:
@@ -494,6 +505,14 @@ def _run(args: argparse.Namespace) -> int:
         while faults and faults[0][0] <= elapsed:
             _, key, value = faults.pop(0)
             emu.faults.set(key, value)
+            print(json.dumps({"event": "fault", "t_s": round(elapsed, 3), key: value}), flush=True)
+        while pending:
+            key, _, value = pending.popleft().partition("=")
+            try:
+                emu.faults.set(key, value)
+            except ValueError as exc:
+                print(json.dumps({"event": "error", "error": str(exc)}), flush=True)
+                continue
             print(json.dumps({"event": "fault", "t_s": round(elapsed, 3), key: value}), flush=True)
         return stopping or (args.duration > 0 and elapsed >= args.duration)
 

@@ -1,0 +1,219 @@
+"""Runs inside the virtme-ng guest of test_vcan_vm.py, on a real vcan0 (socketcan).
+
+Processes, as on the robot: a Zenoh router (`tileloc router`), the CAN driver (`tileloc run can`),
+and the Saturn CAN emulator (`python -m tileloc.sim.can_emulator`), each its own process. This
+script is the rest of the robot: it publishes `cmd/wheels`/`cmd/estop` over Zenoh, listens to the
+driver's outputs and health, sniffs vcan0 with kernel timestamps, and breaks things: faults through
+the emulator's stdin, and the interface itself taken down and up. It prints one line
+`VCAN-RESULT {json}` with what it measured; the test on the host judges it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import struct
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import can
+
+from tileloc.runtime.config import load_config
+from tileloc.runtime.keys import key
+from tileloc.runtime.messages import Compass, Estop, Health, Odometry, WheelCommand, decode
+from tileloc.runtime.zenoh_session import ZenohBus, open_session
+
+RID = "vmtest"
+OVERRIDES = [f"robot.id={RID}", "can.interface=socketcan", "can.channel=vcan0"]
+PY = sys.executable
+T0 = time.time()
+
+
+def log(text: str) -> None:
+    print(f"[{time.time() - T0:6.1f}s] {text}", flush=True)
+
+
+class Sniffer(threading.Thread):
+    """Every frame on vcan0 with its kernel timestamp; reopens itself when the link goes down."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.frames: list[tuple[float, int, bytes, bool]] = []
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        bus = None
+        while not self.stop.is_set():
+            try:
+                if bus is None:
+                    bus = can.Bus(interface="socketcan", channel="vcan0")
+                m = bus.recv(0.1)
+                if m is not None:
+                    self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data), m.is_error_frame))
+            except Exception:
+                if bus is not None:
+                    bus.shutdown()
+                bus = None
+                time.sleep(0.05)
+        if bus is not None:
+            bus.shutdown()
+
+    def motor_commands(self, after: float) -> list[tuple[float, int, int, int]]:
+        out = []
+        for ts, cid, data, err in list(self.frames):
+            if not err and ts > after and 0x600 < cid < 0x680 and len(data) == 8 and data[0] == 0x23:
+                _, index, sub, value = struct.unpack("<BHBi", data)
+                if index == 0x2000:
+                    out.append((ts, cid - 0x600, sub, value))
+        return out
+
+
+def main() -> int:
+    config = load_config(overrides=OVERRIDES)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cli = [PY, "-m", "tileloc.runtime.cli"]
+    sets = [a for o in OVERRIDES for a in ("--set", o)]
+    result: dict[str, Any] = {}
+    procs: dict[str, subprocess.Popen] = {}
+    sniffer = Sniffer()
+    sniffer.start()
+    procs["router"] = subprocess.Popen([*cli, "router", *sets], env=env, stdout=subprocess.DEVNULL)
+    procs["emulator"] = subprocess.Popen(
+        [PY, "-m", "tileloc.sim.can_emulator", "--interface", "socketcan", "--channel", "vcan0",
+         "--control-stdin", *sets],
+        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    procs["can"] = subprocess.Popen([*cli, "run", "can", *sets], env=env)
+    log("processes started; waiting for the router")
+    bus = ZenohBus(open_session(config.zenoh, None, 300.0))  # TCG under load: python starts slowly
+    inbox: queue.Queue[tuple[float, str, Any]] = queue.Queue()
+    types = {"sensors/odometry": Odometry, "sensors/compass": Compass, "health/can": Health}
+    for path, typ in types.items():
+        bus.subscribe(
+            key(RID, path), lambda _k, p, path=path, typ=typ: inbox.put((time.time(), path, decode(p, typ)))
+        )
+    seen: list[tuple[float, str, Any]] = []
+
+    def pump(seconds: float, cmd: tuple[float, float] | None = None) -> float:
+        """Run for `seconds`, publishing `cmd` at 20 Hz; returns the wall time of the last command."""
+        end = time.time() + seconds
+        last = 0.0
+        next_cmd = time.time()
+        while time.time() < end:
+            if cmd is not None and time.time() >= next_cmd:
+                last = time.time()
+                bus.publish(
+                    key(RID, "cmd/wheels"),
+                    WheelCommand(stamp_ns=time.time_ns(), left_m_s=cmd[0], right_m_s=cmd[1]),
+                )
+                next_cmd += 0.05
+            try:
+                seen.append(inbox.get(timeout=0.01))
+            except queue.Empty:
+                pass
+        return last
+
+    def fault(line: str) -> None:
+        assert procs["emulator"].stdin is not None
+        procs["emulator"].stdin.write(line + "\n")
+        procs["emulator"].stdin.flush()
+
+    def health_since(t: float) -> list[Health]:
+        return [m for ts, p, m in seen if p == "health/can" and ts >= t]
+
+    def since(path: str, t: float) -> list[Any]:
+        return [m for ts, p, m in seen if p == path and ts >= t]
+
+    try:
+        t_boot = time.time()
+        while not health_since(0) and time.time() - t_boot < 300:
+            pump(0.5)
+        result["startup_s"] = round(time.time() - t_boot, 1)
+        log(f"driver up after {result['startup_s']} s")
+        pump(1.0)
+
+        # 1. Drive: commands on the bus, speeds and compass back.
+        t = time.time()
+        last = pump(3.0, (0.3, 0.3))
+        cmds = [c for c in sniffer.motor_commands(t) if c[3] != 0]
+        result["drive_commands"] = sorted({(n, s, v) for _, n, s, v in cmds})
+        odo = since("sensors/odometry", t + 1.5)
+        result["odometry_n"] = len(odo)
+        result["odometry_last"] = [odo[-1].v_left_m_s, odo[-1].v_right_m_s] if odo else None
+        result["compass_n"] = len(since("sensors/compass", t))
+        log(f"drive: {len(cmds)} command frames, {len(odo)} odometry, {result['compass_n']} compass")
+
+        # 2. Deadman: commands stop; zeros must be on the bus within 250 ms.
+        pump(1.0)
+        zeros: dict[tuple[int, int], float] = {}
+        for ts, n, s, v in sniffer.motor_commands(last):
+            if v == 0:
+                zeros.setdefault((n, s), ts)
+        result["deadman_channels"] = len(zeros)
+        result["deadman_latency_s"] = round(max(zeros.values()) - last, 4) if zeros else None
+        log(f"deadman latency {result['deadman_latency_s']} s over {len(zeros)} channels")
+
+        # 3. A silent controller, then error frames and corrupted payloads, from the emulator.
+        fault("silent=back")
+        t = time.time()
+        pump(2.0, (0.2, 0.2))
+        result["silent_health"] = [(h.status, h.detail.get("back_silent")) for h in health_since(t)]
+        fault("silent=")
+        fault("error_frame_hz=20")
+        fault("corrupt_fraction=0.2")
+        t = time.time()
+        pump(2.0, (0.2, 0.2))
+        hs = health_since(t)
+        result["error_health"] = [h.status for h in hs]
+        result["error_frames"] = hs[-1].detail.get("error_frames", 0) if hs else 0
+        result["bad_frames"] = (
+            sum(v for k, v in hs[-1].detail.items() if k.startswith(("bad_frame", "bad_value"))) if hs else 0
+        )
+        fault("clear=")
+        pump(2.0, (0.2, 0.2))
+
+        # 4. The interface goes down under the driver, then comes back.
+        subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        t = time.time()
+        pump(2.0, (0.2, 0.2))
+        result["link_down_health"] = [h.status for h in health_since(t)]
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+        t = time.time()
+        pump(8.0, (0.2, 0.2))
+        result["after_up_health"] = [h.status for h in health_since(t)]
+        result["after_up_odometry_n"] = len(since("sensors/odometry", t + 4.0))
+        result["can_alive"] = procs["can"].poll() is None
+
+        # 5. Estop over Zenoh, then shutdown: zeros on stop().
+        t = time.time()
+        bus.publish(key(RID, "cmd/estop"), Estop(stamp_ns=time.time_ns(), stop=True, reason="vm test"))
+        pump(1.0, (0.2, 0.2))
+        tail = [c for c in sniffer.motor_commands(t + 0.3)]
+        result["estop_nonzero_after"] = len([c for c in tail if c[3] != 0])
+        result["estop_zero_after"] = len([c for c in tail if c[3] == 0])
+        t = time.time()
+        procs["can"].terminate()
+        result["can_exit"] = procs["can"].wait(20)
+        time.sleep(0.3)
+        result["stop_zeros"] = len([c for c in sniffer.motor_commands(t) if c[3] == 0])
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        sniffer.stop.set()
+        bus.close()
+    result["total_s"] = round(time.time() - T0, 1)
+    print("VCAN-RESULT " + json.dumps(result), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
