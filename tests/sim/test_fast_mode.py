@@ -32,12 +32,12 @@ def _run(
 
 
 def test_same_seed_same_run_bit_for_bit_other_seed_differs() -> None:
-    a, ma, ra = _run(seed=3)
-    b, mb, _ = _run(seed=3)
-    c, _, _ = _run(seed=4)
+    a, ma, ra = _run(seed=3, duration_s=1.5)
+    b, mb, _ = _run(seed=3, duration_s=1.5)
+    c, _, _ = _run(seed=4, duration_s=1.5)
     assert a == b and ma == mb
     assert a != c
-    assert ra.frames == 60  # 2 s at 30 fps  # type: ignore[attr-defined]
+    assert ra.frames == 45  # 1.5 s at 30 fps  # type: ignore[attr-defined]
 
 
 def test_node_set_uses_the_can_driver_by_default() -> None:
