@@ -58,13 +58,12 @@ class ControllerNode(Node):
         "cmd/estop": Input("on_estop", latest=False, depth=16),
     }
     outputs = ("cmd/wheels", "state/setpoint")
-    # The runtimes schedule ticks from this class attribute (the packaged controller.rate_hz);
-    # a different configured rate is reported at start, see start().
-    tick_hz = 20.0
+    tick_hz = 20.0  # replaced by controller.rate_hz in __init__
 
     def __init__(self, config: Config, ctx: Context) -> None:
         super().__init__(config, ctx)
         self.cfg = config.controller
+        self.tick_hz = self.cfg.rate_hz
         self.path = path_from_config(config)
         self.control = Controller(params_from_config(config))
         self.stale_ns = int(round(self.cfg.stale_estimate_s * NS))
@@ -78,13 +77,6 @@ class ControllerNode(Node):
     def start(self) -> None:
         self.last_tick_ns = self.ctx.now_ns()
         self.ctx.set_status("no-estimate")
-        if abs(self.cfg.rate_hz - self.tick_hz) > 1e-9:
-            # The runtimes schedule ticks from the class attribute; the loop itself uses the
-            # measured interval, so it stays correct, just not at the configured rate.
-            self.ctx.log.warning(
-                "rate", f"controller: ticking at {self.tick_hz} Hz, not controller.rate_hz={self.cfg.rate_hz}"
-            )
-            self.ctx.set_detail("tick_hz", self.tick_hz)
 
     # -- inputs ---------------------------------------------------------------------------------
     def on_estimate(self, msg: Estimate) -> None:

@@ -46,8 +46,9 @@ class Lockstep:
         for path in host.specs:
             self._subs.setdefault(path, []).append(host)
         host.start()
-        if node_cls.tick_hz:
-            self.every(int(round(NS / node_cls.tick_hz)), host.tick)
+        tick_hz = host.node.tick_hz  # an instance may set its rate from config
+        if tick_hz:
+            self.every(int(round(NS / tick_hz)), host.tick)
         self.every(self._health_period_ns, host.publish_health)
         return host
 

@@ -149,8 +149,9 @@ async def run_node(
 
     tasks.append(asyncio.create_task(dispatch()))
     tasks.append(asyncio.create_task(health()))
-    if node_cls.tick_hz:
-        tasks.append(asyncio.create_task(ticker(1.0 / node_cls.tick_hz)))
+    tick_hz = host.node.tick_hz  # an instance may set its rate from config
+    if tick_hz:
+        tasks.append(asyncio.create_task(ticker(1.0 / tick_hz)))
     background = getattr(host.node, "background", None)
     if background is not None and inspect.iscoroutinefunction(background):
         tasks.append(asyncio.create_task(background()))

@@ -116,3 +116,15 @@ def test_an_interceptor_sits_between_publisher_and_subscribers() -> None:
     assert relay.received == {"sensors/compass": 10}
     assert relay.rejected == {"sensors/compass": 10}
     assert sum(isinstance(s, bytes) for s in seen) == 10  # taps see what subscribers got
+
+
+def test_an_instance_may_set_its_tick_rate_from_config() -> None:
+    class Configured(Talker):
+        def __init__(self, config, ctx) -> None:
+            super().__init__(config, ctx)
+            self.tick_hz = config.controller.rate_hz
+
+    ls = Lockstep(load_config(overrides=["controller.rate_hz=50"]))
+    host = ls.add(Configured)
+    ls.run_for(1.0)
+    assert host.published["sensors/compass"] == 50
