@@ -200,7 +200,9 @@ def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str,
         out["lost_fraction"] = float(lost.mean())
         out["longest_lost_s"] = _longest_run_s(stamps[idx], lost)
         if log.estimate_log_ns:
-            lat = (np.array(log.estimate_log_ns, dtype=np.int64)[idx] - stamps[idx]) / 1e6
+            # Frame stamp → estimate published: only estimates made from a frame.
+            from_frame = np.array([ests[i].image_stamp_ns > 0 for i in idx])
+            lat = (np.array(log.estimate_log_ns, dtype=np.int64)[idx] - stamps[idx])[from_frame] / 1e6
             out["latency_ms_p50"] = _pct(lat, 50)
             out["latency_ms_p99"] = _pct(lat, 99)
         if log.odometry and log.compass:

@@ -106,8 +106,12 @@ class SimNode(Node):
     def next_event_ns(self) -> int:
         return min(c.due_ns for c in self._cadences.values())
 
-    def advance(self, now_ns: int) -> int:
-        """Run every event due at or before `now_ns`, in time order; returns how many ran."""
+    def advance(self, now_ns: int, max_late_ns: int | None = None) -> int:
+        """Run every event due at or before `now_ns`, in time order; returns how many ran.
+
+        `max_late_ns` (real time only): a camera frame due longer ago than this is dropped, as a
+        real camera drops frames, instead of rendering a backlog that only makes the node later.
+        """
         assert self.world is not None
         n = 0
         while True:
@@ -116,7 +120,10 @@ class SimNode(Node):
             if t > now_ns:
                 break
             self.world.step_to(t)
-            self._emit[kind]()
+            if kind == CAMERA and max_late_ns is not None and now_ns - t > max_late_ns:
+                self.ctx.count("frames_dropped_late")
+            else:
+                self._emit[kind]()
             cad.advance()
             n += 1
         self.world.step_to(now_ns)
@@ -129,7 +136,7 @@ class SimNode(Node):
             if delay_s > 0:
                 await asyncio.sleep(delay_s)
             try:
-                self.advance(self.ctx.now_ns())
+                self.advance(self.ctx.now_ns(), max_late_ns=int(self._cadences[CAMERA].period_ns))
             except Exception as exc:  # keep the world running; the count shows the problem
                 self.ctx.count("event_error")
                 self.ctx.log.warning("event", f"sim: event failed: {exc!r}")

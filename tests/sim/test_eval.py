@@ -163,3 +163,21 @@ def test_eval_refuses_a_log_without_truth(tmp_path: Path, capsys: pytest.Capture
     assert main(["eval", str(path)]) == 2
     assert "no sim/truth" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_latency_counts_only_estimates_made_from_a_frame() -> None:
+    log = synthetic()
+    blind = Estimate(
+        stamp_ns=int(5.0 * NS),
+        status="tracking",
+        hypotheses=log.estimates[0].hypotheses,
+        hull=log.estimates[0].hull,
+        x_m=0.5,
+        y_m=0.5,
+        heading_rad=H,
+        image_stamp_ns=0,
+    )  # a prediction published through a camera gap
+    log.estimates.append(blind)
+    log.estimate_log_ns.append(int(5.0 * NS) + 900_000_000)
+    m = metrics(log, tracking_settle_s=0.0)
+    assert m["latency_ms_p99"] == pytest.approx(4.0)

@@ -46,3 +46,17 @@ def test_can_mode_sensors_come_from_the_driver_and_commands_reach_the_wheels() -
     c = seen["sensors/compass"][-1][1]
     nearest = min(truth, key=lambda m: abs(m.stamp_ns - c.stamp_ns))
     assert abs(c.heading_rad - nearest.heading_rad) < 0.05
+
+
+def test_real_time_drops_frames_it_is_too_late_for() -> None:
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    ls, hosts = build_lockstep(config, ["sim"])
+    node = hosts["sim"].node
+    period = round(NS / 30)
+    # As if the process had stalled for a second: of the 30 frames due, those more than one period
+    # late are dropped, not rendered late; the last period's (at 1 s − period and 1 s) still render.
+    node.advance(NS, max_late_ns=period)
+    assert node.frames == 2 and hosts["sim"].detail["frames_dropped_late"] == 28
+    node.advance(NS + period, max_late_ns=period)
+    assert node.frames == 3
+    ls.stop()
