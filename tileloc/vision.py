@@ -19,7 +19,7 @@ a1 = (cy − v)/s, a2 = (cx − u)/s, cx = (width − 1)/2, cy = (height − 1)/
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -238,7 +238,23 @@ def _check_image(gray: object, camera: CameraModel) -> np.ndarray:
 # ==================================================================================================
 # The observer
 # ==================================================================================================
-_BANDS = 3  # blocks per axis of the rotated frame for the local-phase fit
+_BANDS = 4  # blocks per axis of the rotated frame for the local-phase fit
+# Relative change of the smoothed illumination per (quarter-resolution) pixel above which pixels
+# are treated as a shadow edge; lighting gradients and vignetting stay well below it.
+_SHADING_EDGE_PER_PX = 0.01
+# Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
+_BOUND_K = 8.0
+_BOUND_FLOOR_PX = 0.2
+_BOUND_FLOOR_DEG = 0.03
+# Frames whose bound would exceed these are unreadable (None): a bound that wide says the fit
+# does not describe the image (no grid, heavy occlusion), not that the grid is there but vague.
+_MAX_BOUND_TILES = 0.05
+_MAX_BOUND_DEG = 1.0
+# A heading correction beyond this triggers a second fold at the corrected orientation (the fold
+# smears lines by correction × block length); beyond it again, the frame is unreadable.
+_MAX_HEADING_STEP_RAD = math.radians(0.6)
+# Blocks (of _BANDS²) per line family with a complete fold, below which the frame is unreadable.
+_MIN_BLOCKS = 6
 
 
 @dataclass
@@ -337,14 +353,16 @@ class TileObserver:
         mean, spread = float(mean_sd[0][0, 0]), float(mean_sd[1][0, 0])
         if spread < 2.0 or mean < 8.0 or mean > 247.0:
             return None  # blank, black or saturated
+        jf = self._mask_shading_edges(work, work.astype(np.float32))
         # 1. Orientation mod π/2: Σ (gu + i·gv)⁴/|g|² has argument 4·θ for both line families
         #    (weight |g|²: |g|⁴ lets a few aliased strong edges dominate). Scharr derivatives: far
         #    more isotropic than Sobel once angles are multiplied by 4. Needs to be within ~1°
-        #    only: step 4 measures the residual rotation.
-        jf = work.astype(np.float32)
-        # Every other gradient sample suffices (computed at full working resolution: no aliasing).
+        #    only: the fold measures the residual rotation (and a second pass follows if not).
+        #    Every other gradient sample suffices (computed at working resolution: no aliasing).
         gu = np.ascontiguousarray(cv2.Scharr(jf, cv2.CV_32F, 1, 0)[::2, ::2])
         gv = np.ascontiguousarray(cv2.Scharr(jf, cv2.CV_32F, 0, 1)[::2, ::2])
+        cv2.patchNaNs(gu, 0.0)
+        cv2.patchNaNs(gv, 0.0)
         guu = cv2.multiply(gu, gu)
         gvv = cv2.multiply(gv, gv)
         a = cv2.subtract(guu, gvv)
@@ -358,6 +376,19 @@ class TileObserver:
             return None
         coherence = math.hypot(re4, im4) / e4
         theta0 = 0.25 * math.atan2(im4, re4)
+        obs = self._fold_and_fit(jf, theta0, coherence, spread)
+        if obs is None or abs(obs[1]) <= _MAX_HEADING_STEP_RAD:
+            return None if obs is None else obs[0]
+        # The first orientation was off by more than the fold tolerates well: fold again there.
+        obs = self._fold_and_fit(jf, theta0 + obs[1], coherence, spread)
+        if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
+            return None
+        return obs[0]
+
+    def _fold_and_fit(
+        self, jf: np.ndarray, theta0: float, coherence: float, spread: float
+    ) -> tuple[Observation, float] | None:
+        """Steps 2–4 at orientation theta0: the observation and the heading correction it made."""
         # 2. Resample into the grid-aligned frame R: row q1, column q2, one tile = P pixels, with
         #    w1 = Y1 + q1/P and w2 = Y2 + q2/P (q relative to the principal point).
         p = self._period
@@ -365,7 +396,7 @@ class TileObserver:
         cam = self.camera
         k_u = cam.px_per_tile / (p * self._step)
         k_v = cam.px_per_tile_v / (p * self._step)
-        hj, wj = work.shape
+        hj, wj = jf.shape
         wr = int(math.ceil((abs(ct) * wj + abs(st) * hj) / k_u)) | 1
         hr = int(math.ceil((abs(st) * wj + abs(ct) * hj) / k_v)) | 1
         cc, rc = (wr - 1) // 2, (hr - 1) // 2
@@ -390,7 +421,7 @@ class TileObserver:
         e2 = cv2.multiply(g2, g2)
         cv2.patchNaNs(e1, 0.0)
         cv2.patchNaNs(e2, 0.0)
-        # 4. Fold modulo P in 3×3 blocks: family 1 folds rows, family 2 folds columns. Per-row
+        # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns. Per-row
         #    (per-column) sums within each band are matrix products with band indicators (BLAS).
         col_edges = np.linspace(0, wr, _BANDS + 1).astype(int)
         row_edges = np.linspace(0, hr, _BANDS + 1).astype(int)
@@ -404,6 +435,28 @@ class TileObserver:
         fam2 += _moment_views(mom, True)
         return self._fit(fam1, fam2, theta0, coherence, spread)
 
+    def _mask_shading_edges(self, work: np.ndarray, jf: np.ndarray) -> np.ndarray:
+        """NaN out the pixels near a sharp change of illumination (the edge of a shadow).
+
+        A shadow edge is one step edge with the contrast of a grout line; folded over a block it
+        biases the block's phase. Smoothing over half a tile removes the grid (its fundamental is
+        attenuated ~150×) but keeps illumination; where that changes by more than a few percent
+        per pixel, the pixels are dropped (the NaN propagates through the derivatives).
+        """
+        q = cv2.resize(work, (work.shape[1] // 2, work.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        sm = cv2.GaussianBlur(q.astype(np.float32), (0, 0), self._period / 4.0)
+        gx = cv2.Scharr(sm, cv2.CV_32F, 1, 0, scale=1.0 / 16)
+        gy = cv2.Scharr(sm, cv2.CV_32F, 0, 1, scale=1.0 / 16)
+        rel = cv2.magnitude(gx, gy) / (sm + np.float32(4.0))
+        edge = (rel > np.float32(_SHADING_EDGE_PER_PX)).astype(np.uint8)
+        if not edge.any():
+            return jf
+        edge = cv2.dilate(edge, np.ones((3, 3), np.uint8))
+        big = cv2.resize(edge, (jf.shape[1], jf.shape[0]), interpolation=cv2.INTER_NEAREST)
+        out = jf.copy()
+        out[big.astype(bool)] = np.nan
+        return out
+
     def _fit(
         self,
         fam1: tuple[np.ndarray, ...],
@@ -411,7 +464,7 @@ class TileObserver:
         theta0: float,
         coherence: float,
         spread: float,
-    ) -> Observation | None:
+    ) -> tuple[Observation, float] | None:
         """Weighted robust LS of the 2×9 local phases (tile units; q_n, q_t block moments in tiles):
 
             family 1: Y1_b = Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2]
@@ -425,6 +478,8 @@ class TileObserver:
         phase1, amp1, _, n1, t1, nn1, nt1, tt1 = (a.ravel() for a in fam1)
         phase2, amp2, _, n2, t2, nn2, nt2, tt2 = (a.ravel() for a in fam2)
         nb = phase1.size
+        if min(int((amp1 > 0).sum()), int((amp2 > 0).sum())) < _MIN_BLOCKS:
+            return None  # too little of the grid visible (occlusion, shadow) for the 7-parameter fit
         w = np.concatenate([amp1**2, amp2**2])
         if not np.all(np.isfinite(w)) or w.sum() <= 0:
             return None
@@ -457,7 +512,7 @@ class TileObserver:
                 return None
             resid = obs - design @ sol
             # Robust reweighting (Cauchy) against blocks spoiled by a shadow edge or a stain.
-            scale = max(_weighted_rms(resid, base), 1e-4)
+            scale = max(_weighted_median(np.abs(resid), base) * 1.4826, 1e-4)
             weights = base / (1.0 + (resid / (2.5 * scale)) ** 2)
         normal = (design * weights[:, None]).T @ design
         try:
@@ -484,17 +539,24 @@ class TileObserver:
         bound = self._bound(se, quality)
         if bound is None:
             return None
-        return self._to_robot((y1, y2, y3), bound, quality)
+        return self._to_robot((y1, y2, y3), bound, quality), delta
 
     def _bound(self, se: np.ndarray, quality: dict[str, float]) -> Vec3 | None:
-        """Half-widths from the fit's standard errors, inflated and floored (calibrated on the
-        robustness set by the vision benchmark so the truth is outside on < 0.1 % of frames)."""
-        k = 6.0 * self.bound_scale
-        b1 = k * float(se[0]) + 0.004
-        b2 = k * float(se[2]) + 0.004
-        b3 = k * float(se[4]) + math.radians(0.05)
+        """Half-widths: K standard errors of the fit plus a floor for the model error.
+
+        The standard errors come from the fit's own residuals (robust scale), so they grow with
+        noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
+        frames of the robustness set (render.sample_case, seeds 10 and 11): no violations at
+        K = 8 with floors of 0.2 px and 0.03°, 2 at K = 6 (0.04 %). What the fit cannot see
+        (strong vignetting, tilt beyond the perspective model) is what the floor and K cover.
+        """
+        k = _BOUND_K * self.bound_scale
+        floor_pos = _BOUND_FLOOR_PX / self.camera.px_per_tile * self.bound_scale
+        b1 = k * float(se[0]) + floor_pos
+        b2 = k * float(se[2]) + floor_pos
+        b3 = k * float(se[4]) + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
         quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
-        if max(b1, b2) > 0.08 or b3 > math.radians(3.0):
+        if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
         return (b1, b2, b3)
 
@@ -595,3 +657,9 @@ def _wrap_half_arr(v: np.ndarray) -> np.ndarray:
 
 def _weighted_rms(r: np.ndarray, w: np.ndarray) -> float:
     return float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-30)))
+
+
+def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
+    order = np.argsort(v)
+    cw = np.cumsum(w[order])
+    return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
