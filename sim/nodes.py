@@ -19,6 +19,7 @@ interpolation for the estimates of that frame.
 from __future__ import annotations
 
 import asyncio
+import copy
 import logging
 import math
 from collections.abc import Callable
@@ -66,6 +67,10 @@ class SimNode(Node):
         self._emit: dict[int, Callable[[], None]] = {}
         self.frames = 0
         self._last_truth_ns = -1
+        # Real time only: a frame rendered before it is due (stamp, motion key, pixels).
+        self._ahead: tuple[int, int, Any, Any] | None = None  # (stamp, cmd_version, pixels, robot)
+        self._render_ns = 0
+        self._lead_ns = 5_000_000
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
@@ -130,16 +135,47 @@ class SimNode(Node):
         return n
 
     async def background(self) -> None:
-        """Real time: sleep until each due time on the runtime clock, then run what is due."""
+        """Real time: sleep until each due time on the runtime clock, then run what is due.
+
+        A camera frame is rendered ahead, `_lead_ns` before it is due, from a copy of the robot
+        stepped to the frame's instant: if no command changed the motion meanwhile, the world
+        adopts that copy and the frame goes out at its stamp instead of a render time later.
+        """
+        cam = self._cadences[CAMERA]
+        max_late_ns = int(cam.period_ns)
         while True:
-            delay_s = (self.next_event_ns() - self.ctx.now_ns()) / NS
+            now = self.ctx.now_ns()
+            wake = self.next_event_ns()
+            if self._ahead is None or self._ahead[0] != cam.due_ns:
+                if cam.due_ns - self._lead_ns <= now:
+                    self._render_ahead(cam.due_ns)
+                else:
+                    wake = min(wake, cam.due_ns - self._lead_ns)
+            delay_s = (wake - self.ctx.now_ns()) / NS
             if delay_s > 0:
                 await asyncio.sleep(delay_s)
             try:
-                self.advance(self.ctx.now_ns(), max_late_ns=int(self._cadences[CAMERA].period_ns))
+                self.advance(self.ctx.now_ns(), max_late_ns=max_late_ns)
             except Exception as exc:  # keep the world running; the count shows the problem
                 self.ctx.count("event_error")
                 self.ctx.log.warning("event", f"sim: event failed: {exc!r}")
+
+    def _render_ahead(self, due_ns: int) -> None:
+        assert self.world is not None and self.camera is not None
+        t0 = self.ctx.now_ns()
+        ghost = copy.deepcopy(self.world.robot)
+        t = self.world.t_ns
+        while t < due_ns:  # the same steps World.step_to will take
+            dt_ns = min(self.world.max_step_ns, due_ns - t)
+            ghost.step(dt_ns / NS)
+            t += dt_ns
+        p = ghost.pose
+        pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, ghost.speed_m_s)
+        self._ahead = (due_ns, ghost.cmd_version, pixels, ghost)
+        took = self.ctx.now_ns() - t0
+        self._render_ns = took if self._render_ns == 0 else int(0.9 * self._render_ns + 0.1 * took)
+        period = int(self._cadences[CAMERA].period_ns)
+        self._lead_ns = min(2 * self._render_ns + 1_000_000, period // 2)
 
     # -- outputs --------------------------------------------------------------------------------
     def _truth(self) -> None:
@@ -164,9 +200,18 @@ class SimNode(Node):
 
     def _frame(self) -> None:
         assert self.world is not None and self.camera is not None
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == self.world.t_ns and ahead[1] == self.world.robot.cmd_version:
+            # No command since the look-ahead: the world takes the trajectory the frame shows (a
+            # different draw of the slip noise than stepping here would give, equally valid).
+            self.world.robot = ahead[3]
+            pixels = ahead[2]
+            self.ctx.count("frames_rendered_ahead")
+        else:
+            r = self.world.robot
+            p = r.pose
+            pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, r.speed_m_s)
         self._truth()
-        p, r = self.world.robot.pose, self.world.robot
-        pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, r.speed_m_s)
         header = ImageHeader(
             stamp_ns=self.world.t_ns,
             width=pixels.shape[1],

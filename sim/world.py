@@ -82,6 +82,7 @@ class Saturn:
         self.pose = Pose(float(x), float(y), float(h))
         self.cmd_left_m_s = 0.0
         self.cmd_right_m_s = 0.0
+        self.cmd_version = 0
         self.wheel_left_m_s = 0.0  # wheel surface speed (what an encoder measures)
         self.wheel_right_m_s = 0.0
         self._slip_z = [0.0, 0.0]  # OU states behind the per-side slip
@@ -91,8 +92,11 @@ class Saturn:
 
     def command(self, left_m_s: float, right_m_s: float) -> None:
         lim = self.max_speed_m_s
-        self.cmd_left_m_s = min(max(float(left_m_s), -lim), lim)
-        self.cmd_right_m_s = min(max(float(right_m_s), -lim), lim)
+        left = min(max(float(left_m_s), -lim), lim)
+        right = min(max(float(right_m_s), -lim), lim)
+        if (left, right) != (self.cmd_left_m_s, self.cmd_right_m_s):
+            self.cmd_version += 1  # lets a look-ahead copy know whether it is still valid
+        self.cmd_left_m_s, self.cmd_right_m_s = left, right
 
     def slip(self) -> tuple[float, float]:
         """Current slip fraction per side, in [0, slip_max]."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from tileloc.sim.nodes import CAMERA
 from tileloc.sim.run import build_lockstep, private_virtual_bus
 from tileloc.sim.scenario import sim_config
 
@@ -59,4 +60,31 @@ def test_real_time_drops_frames_it_is_too_late_for() -> None:
     assert node.frames == 2 and hosts["sim"].detail["frames_dropped_late"] == 28
     node.advance(NS + period, max_late_ns=period)
     assert node.frames == 3
+    ls.stop()
+
+
+def test_frame_rendered_ahead_is_used_only_if_no_command_came_between() -> None:
+    config = private_virtual_bus(
+        sim_config("default", overrides=["sim.sensors=direct", "camera.noise_std=0"])
+    )
+    ls, hosts = build_lockstep(config, ["sim"])
+    node, host = hosts["sim"].node, hosts["sim"]
+    frames: list[Any] = []
+    truths: list[Any] = []
+    ls.tap(lambda p, m, _pl, _e, _t: (frames if p == "camera/image" else truths).append(m))
+    node.world.command(0.3, 0.2)
+    due = node._cadences[CAMERA].due_ns
+    node._render_ahead(due)
+    node.advance(due)
+    assert host.detail.get("frames_rendered_ahead") == 1
+    # The truth at the frame's stamp is the pose the frame was rendered from.
+    at_frame = [t for t in truths if t.stamp_ns == due][-1]
+    fresh = node.camera.render(at_frame.x_m, at_frame.y_m, at_frame.heading_rad, node.world.robot.speed_m_s)
+    assert (frames[-1].pixels == fresh).all()
+    # A command between look-ahead and frame: the look-ahead is stale and not used.
+    due2 = node._cadences[CAMERA].due_ns
+    node._render_ahead(due2)
+    node.world.command(-0.1, 0.4)
+    node.advance(due2)
+    assert host.detail.get("frames_rendered_ahead") == 1 and node.frames == 2
     ls.stop()
