@@ -315,7 +315,7 @@ class TileObserver:
         """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read."""
         img = _check_image(gray, self.camera)
         if self.method == "hough":
-            return self._observe_hough(img)
+            return _hough_observe(self, img)
         return self._observe_primary(img)
 
     def _working(self, img: np.ndarray) -> np.ndarray:
@@ -663,3 +663,170 @@ def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
     order = np.argsort(v)
     cw = np.cumsum(w[order])
     return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+# ==================================================================================================
+# The baseline: the original pipeline with its defects fixed
+# ==================================================================================================
+_HOUGH_K = 8.0  # bound = K · standard error of the circular means + floor (as the primary)
+_HOUGH_FLOOR_PX = 0.5
+_HOUGH_FLOOR_DEG = 0.1
+
+
+def _hough_observe(observer: TileObserver, img: np.ndarray) -> Observation | None:
+    """Grey → Laplacian → Canny → close + dilate → HoughLinesP → 4α orientation → bags → offsets.
+
+    Fixes over the seed report: offsets are signed (side of the principal point along the line
+    family's normal) and averaged as phases on the circle (a median of fractional offsets near 0
+    and 1 gives ½); both Canny edges of a grout line enter the circular mean, which is their centre.
+    """
+    cam = observer.camera
+    s = cam.px_per_tile
+    blur = cv2.GaussianBlur(img, (5, 5), 0)
+    lap = cv2.convertScaleAbs(cv2.Laplacian(blur, cv2.CV_16S, ksize=3))
+    edges = cv2.Canny(lap, 40, 120)
+    kernel = np.ones((3, 3), np.uint8)
+    edges = cv2.dilate(cv2.morphologyEx(edges, cv2.MORPH_CLOSE, kernel), kernel)
+    lines = cv2.HoughLinesP(edges, 1, math.pi / 180, threshold=80, minLineLength=int(0.5 * s), maxLineGap=6)
+    if lines is None or len(lines) < 4:
+        return None
+    seg = np.asarray(lines).reshape(-1, 4).astype(np.float64)
+    # Endpoints into the camera frame (tile units): lens and intrinsics handled exactly.
+    u = np.concatenate([seg[:, 0], seg[:, 2]])
+    v = np.concatenate([seg[:, 1], seg[:, 3]])
+    c1, c2 = cam.ideal_px_to_camera(*cam.undistort_px(u, v))
+    n = seg.shape[0]
+    d1 = c1[n:] - c1[:n]
+    d2 = c2[n:] - c2[:n]
+    length = np.hypot(d1, d2)
+    # A line of family 1 runs along Rot(−Y3)·(0, 1) in the camera frame (it keeps w1 constant):
+    # its direction angle atan2(d2, d1) ≡ π/2 − Y3 (mod π/2). Orientation: circular mean of 4α.
+    alpha = np.arctan2(d2, d1)
+    z = np.sum(length * np.exp(4j * alpha))
+    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
+    dev = np.angle(np.exp(4j * (alpha - (math.pi / 2 - y3)))) / 4.0
+    keep = np.abs(dev) < math.radians(4.0)  # orientation filtering, as the report
+    if keep.sum() < 4:
+        return None
+    z = np.sum(length[keep] * np.exp(4j * alpha[keep]))
+    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
+    ct, st = math.cos(y3), math.sin(y3)
+    mid1 = 0.5 * (c1[:n] + c1[n:])
+    mid2 = 0.5 * (c2[:n] + c2[n:])
+    r1 = ct * mid1 - st * mid2  # (Rot(Y3)·c)_1: w1 = Y1 + r1
+    r2 = st * mid1 + ct * mid2
+    # Bags: family 1 lines have constant r1 (direction along r2), family 2 the converse.
+    along2 = np.abs(st * d1 + ct * d2) > np.abs(ct * d1 - st * d2)
+    fam1 = keep & along2
+    fam2 = keep & ~along2
+    if fam1.sum() < 2 or fam2.sum() < 2:
+        return None
+    y1, se1 = _circular_offset(-r1[fam1], length[fam1])
+    y2, se2 = _circular_offset(-r2[fam2], length[fam2])
+    se3 = float(np.sqrt(np.sum(length[keep] * dev[keep] ** 2) / np.sum(length[keep])) / math.sqrt(keep.sum()))
+    floor = _HOUGH_FLOOR_PX / s
+    bound = (_HOUGH_K * se1 + floor, _HOUGH_K * se2 + floor, _HOUGH_K * se3 + math.radians(_HOUGH_FLOOR_DEG))
+    quality = {
+        "lines": float(n),
+        "lines_used": float(keep.sum()),
+        "se1_tiles": se1,
+        "se2_tiles": se2,
+        "se3_rad": se3,
+        "bound_px": max(bound[0], bound[1]) * s,
+    }
+    if max(bound[0], bound[1]) > _MAX_BOUND_TILES * 2 or bound[2] > math.radians(_MAX_BOUND_DEG * 2):
+        return None
+    return observer._to_robot((y1, y2, y3), bound, quality)
+
+
+def _circular_offset(offsets_tiles: np.ndarray, weights: np.ndarray) -> tuple[float, float]:
+    """Weighted circular mean of offsets (period 1 tile) and its standard error (tiles)."""
+    z = np.sum(weights * np.exp(2j * np.pi * offsets_tiles)) / np.sum(weights)
+    mean = math.atan2(z.imag, z.real) / (2 * math.pi)
+    resid = _wrap_half_arr(offsets_tiles - mean)
+    sd = math.sqrt(float(np.sum(weights * resid**2) / np.sum(weights)))
+    return wrap_half(mean), sd / math.sqrt(len(offsets_tiles))
+
+
+# ==================================================================================================
+# Calibration: px_per_tile from the grid period
+# ==================================================================================================
+def estimate_px_per_tile(gray: np.ndarray, min_period_px: float = 8.0) -> float | None:
+    """The grid period in pixels of one image of the tiled floor (None if no grid is found).
+
+    Orientation from the 4th-power structure tensor; for each line family the directional
+    gradient energy is projected onto the family's normal (0.25 px bins, normalised by coverage),
+    and the period is the peak of the projection's zero-padded spectrum, refined parabolically.
+    The two families must agree to 2 %. For an undistorted camera looking straight down this is
+    px_per_tile; average several images (`tileloc calibrate`) taken at different poses.
+    """
+    if not isinstance(gray, np.ndarray):
+        raise TypeError(f"image must be a numpy ndarray (HxW uint8), got {type(gray).__name__}")
+    if gray.size == 0:
+        raise ValueError(f"image is empty (shape {gray.shape})")
+    if gray.ndim != 2:
+        raise ValueError(f"image must be 2-D grey (HxW), got shape {gray.shape}")
+    if gray.dtype != np.uint8:
+        raise TypeError(f"image dtype must be uint8, got {gray.dtype}")
+    h, w = gray.shape
+    f = gray.astype(np.float32)
+    gu = cv2.Scharr(f, cv2.CV_32F, 1, 0)
+    gv = cv2.Scharr(f, cv2.CV_32F, 0, 1)
+    z2 = (gu * gu - gv * gv) + 1j * (2 * gu * gv)
+    mag = np.abs(z2) + 1e-3
+    z4 = np.sum(z2 * z2 / mag)
+    if abs(z4) < 1e-6 * float(mag.sum()):
+        return None
+    theta = 0.25 * math.atan2(z4.imag, z4.real)
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    bin_px = 0.25
+    periods = []
+    for nu, nv in ((math.sin(theta), -math.cos(theta)), (-math.cos(theta), -math.sin(theta))):
+        d = gu * np.float32(nu) + gv * np.float32(nv)
+        t = uu * np.float32(nu) + vv * np.float32(nv)
+        idx = ((t - t.min()) / bin_px).astype(np.int64).ravel()
+        s = np.bincount(idx, weights=(d * d).ravel())
+        c = np.bincount(idx)
+        ok = c >= max(4, 0.2 * c.max())  # the projection's ends are covered by few pixels
+        first, last = np.argmax(ok), len(ok) - np.argmax(ok[::-1])
+        prof = s[first:last] / np.maximum(c[first:last], 1)
+        if prof.size * bin_px < 2.5 * min_period_px:
+            return None
+        prof = (prof - prof.mean()) * np.hanning(prof.size)
+        n_fft = 1 << int(math.ceil(math.log2(prof.size * 16)))
+        spec = np.abs(np.fft.rfft(prof, n_fft))
+        freq = np.fft.rfftfreq(n_fft, d=bin_px)  # cycles per pixel
+        band = (freq > 2.0 / (prof.size * bin_px)) & (freq < 1.0 / min_period_px)
+        if not band.any():
+            return None
+        # Coarse period from the autocorrelation: its strongest peak beyond the smallest period is
+        # the period itself (a thin grout line is nearly a comb whose spectral harmonics rival the
+        # fundamental; a wide one has two edges w apart, which only half-correlate at lag w).
+        acf = np.fft.irfft(spec**2, n_fft)[: prof.size // 2]
+        acf /= np.maximum(prof.size - np.arange(acf.size), 1)  # unbiased: the overlap shrinks
+        lo_lag = int(math.ceil(min_period_px / bin_px))
+        if acf.size <= lo_lag + 2:
+            return None
+        lags = np.arange(acf.size)
+        peaks = (acf[1:-1] > acf[:-2]) & (acf[1:-1] >= acf[2:]) & (lags[1:-1] >= lo_lag)
+        cand = lags[1:-1][peaks]
+        if cand.size == 0:
+            return None
+        best = acf[cand].max()
+        lag = int(cand[np.argmax(acf[cand] > 0.8 * best)])  # the first strong one, not a multiple
+        k0 = n_fft / lag  # spectrum index of the frequency 1/(lag·bin_px)
+        lo, hi = int(k0 * 0.9), int(math.ceil(k0 * 1.1)) + 1
+        lo, hi = max(lo, 1), min(hi, len(spec) - 1)
+        if hi <= lo:
+            return None
+        k = lo + int(np.argmax(spec[lo:hi]))
+        if 0 < k < len(spec) - 1:
+            a, b, cc = spec[k - 1], spec[k], spec[k + 1]
+            den = a - 2 * b + cc
+            shift = 0.5 * (a - cc) / den if den != 0 else 0.0
+        else:
+            shift = 0.0
+        periods.append(1.0 / ((k + shift) * (freq[1] - freq[0])))
+    if abs(periods[0] - periods[1]) > 0.02 * max(periods):
+        return None
+    return float(0.5 * (periods[0] + periods[1]))
