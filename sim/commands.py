@@ -15,7 +15,10 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         "--fast", action="store_true", help="lockstep: one process, simulated clock, deterministic"
     )
     p.add_argument(
-        "--scenario", default=None, metavar="NAME|FILE", help="preset (default, seed, harsh) or YAML file"
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="preset (default, seed, harsh) or YAML file (default: default)",
     )
     p.add_argument(
         "--duration",
@@ -54,7 +57,7 @@ def _run_sim(args: argparse.Namespace) -> int:
     if args.sensors:
         overrides.append(f"sim.sensors={args.sensors}")
     config = sim_config(
-        args.scenario or None, args.config, overrides, duration_s=args.duration, seed=args.seed
+        args.scenario or "default", args.config, overrides, duration_s=args.duration, seed=args.seed
     )
     names, notes = node_set(config)
     for note in notes:
