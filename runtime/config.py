@@ -43,6 +43,8 @@ class RobotConfig(Section):
     # Skid steer turns as if the track were wider than the wheels are apart.
     track_width_eff_m: Pos = 0.55
     max_wheel_speed_m_s: Pos = 0.8
+    # Guaranteed bound on the robot's linear acceleration: the localizer's speed between samples.
+    max_accel_m_s2: Pos = 2.0
 
 
 class TilesConfig(Section):

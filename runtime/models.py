@@ -51,6 +51,7 @@ def localizer_params(config: Config) -> LocalizerParams:
         # uncertainty of the effective track width itself (scaled per sample by the node).
         turn_rate_bound_rad_s=2 * odo.bound_abs_m_s / robot.track_width_eff_m,
         max_speed_m_s=1.5 * max_speed,
+        max_accel_m_s2=robot.max_accel_m_s2,
         max_turn_rate_rad_s=3.0 * max_speed / robot.track_width_eff_m,
         slip_m_s=lc.slip_m_s,
         compass_bound_rad=config.compass.bound_rad,
