@@ -1,0 +1,137 @@
+"""`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision (issue 4).
+
+Both methods run on the same frames: the robustness set of `tileloc.render.sample_case` (every
+condition, every heading, every offset) on a fixed seed, 640×480. Timing is of `observe()` alone,
+on one core (cv2.setNumThreads(1)); rendering is not timed. Errors are modulo the symmetries
+(`tileloc.vision.component_errors`), position in pixels (tile units × px_per_tile), heading in
+degrees (the position error is the Euclidean norm of both components). A bound violation is a
+frame where any component of the true error exceeds its bound. Each frame is timed as the best of
+3 runs, for both methods alike, so that a busy machine does not pass for a slow method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from tileloc.geometry import canonicalize
+from tileloc.render import ROBUSTNESS_CONDITIONS, render, sample_case
+from tileloc.runtime.bench import Bench
+from tileloc.vision import CameraModel, TileObserver, component_errors
+
+_REPEATS = 3
+
+
+def _add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--frames", type=int, default=150, help="primary: frames per condition (default 150)")
+    parser.add_argument(
+        "--hough-frames", type=int, default=15, help="hough: frames per condition (it is ~20-50x slower)"
+    )
+
+
+def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> dict[str, Any]:
+    accepted = [r for r in rows if r["accepted"]]
+    out: dict[str, Any] = {
+        "frames": frames,
+        "median_ms": 1e3 * float(np.median(times_s)),
+        "p99_ms": 1e3 * float(np.percentile(times_s, 99)),
+        "acceptance": len(accepted) / max(frames, 1),
+    }
+    if not accepted:
+        return out | {"bound_violation_rate": float("nan")}
+    pos = np.array([r["pos_err_px"] for r in accepted])
+    head = np.array([r["heading_err_deg"] for r in accepted])
+    bpos = np.array([r["bound_pos_px"] for r in accepted])
+    bhead = np.array([r["bound_heading_deg"] for r in accepted])
+    viol = np.array([r["violation"] for r in accepted])
+    out |= {
+        "median_pos_err_px": float(np.median(pos)),
+        "p99_pos_err_px": float(np.percentile(pos, 99)),
+        "max_pos_err_px": float(pos.max()),
+        "median_heading_err_deg": float(np.median(head)),
+        "p99_heading_err_deg": float(np.percentile(head, 99)),
+        "bound_violation_rate": float(viol.mean()),
+        "bound_violations": int(viol.sum()),
+        "median_bound_pos_px": float(np.median(bpos)),
+        "p99_bound_pos_px": float(np.percentile(bpos, 99)),
+        "median_bound_heading_deg": float(np.median(bhead)),
+    }
+    per: dict[str, Any] = {}
+    for cond in ROBUSTNESS_CONDITIONS:
+        sel = [r for r in rows if r["condition"] == cond]
+        acc = [r for r in sel if r["accepted"]]
+        if not sel:
+            continue
+        per[cond] = {
+            "acceptance": len(acc) / len(sel),
+            "median_pos_err_px": float(np.median([r["pos_err_px"] for r in acc])) if acc else float("nan"),
+            "violations": int(sum(r["violation"] for r in acc)),
+        }
+    out["per_condition"] = per
+    return out
+
+
+def _measure(method: str, per_condition: int, seed: int) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    observers: dict[CameraModel, TileObserver] = {}
+    rows: list[dict[str, Any]] = []
+    times: list[float] = []
+    for cond in ROBUSTNESS_CONDITIONS:
+        for _ in range(per_condition):
+            case = sample_case(cond, rng)
+            img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
+            obs_ = observers.get(case.model_camera)
+            if obs_ is None:
+                obs_ = observers[case.model_camera] = TileObserver(case.model_camera, method=method)
+                obs_.observe(img)  # warm-up (first-call allocations are not the steady state)
+            # Best of a few runs of the same frame: the machine may be shared, and contention only
+            # ever adds time (as timeit does).
+            best = math.inf
+            for _ in range(_REPEATS):
+                t0 = time.perf_counter()
+                obs = obs_.observe(img)
+                best = min(best, time.perf_counter() - t0)
+            times.append(best)
+            row: dict[str, Any] = {"condition": cond, "accepted": obs is not None}
+            if obs is not None:
+                s = case.model_camera.px_per_tile
+                e = component_errors(obs.y, canonicalize(case.pose))
+                row |= {
+                    "pos_err_px": math.hypot(e[0], e[1]) * s,
+                    "heading_err_deg": abs(math.degrees(e[2])),
+                    "bound_pos_px": max(obs.bound[0], obs.bound[1]) * s,
+                    "bound_heading_deg": math.degrees(obs.bound[2]),
+                    "violation": bool(
+                        abs(e[0]) > obs.bound[0] or abs(e[1]) > obs.bound[1] or abs(e[2]) > obs.bound[2]
+                    ),
+                }
+            rows.append(row)
+    return _summary(rows, times, len(rows))
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
+    cv2.setNumThreads(1)
+    frames = 8 if args.quick else args.frames
+    hough_frames = 3 if args.quick else args.hough_frames
+    primary = _measure("primary", frames, args.seed)
+    hough = _measure("hough", hough_frames, args.seed)
+    return {
+        "primary": primary,
+        "hough": hough,
+        "speed_ratio": hough["median_ms"] / primary["median_ms"],
+        "seed": args.seed,
+        "image": "640x480",
+        "conditions": list(ROBUSTNESS_CONDITIONS),
+    }
+
+
+BENCH = Bench(
+    help="vision: ms/frame, errors, acceptance and bound violations, primary vs hough",
+    run=_run,
+    add_arguments=_add_arguments,
+)
