@@ -14,6 +14,12 @@ The camera model says which point of the robot frame R each pixel sees:
 3. mount: a = mount_offset_tiles + Rot(mount_yaw_rad)·c.
 With the defaults (no intrinsics, no distortion, zero mount) this is exactly tile-math.md's
 a1 = (cy − v)/s, a2 = (cx − u)/s, cx = (width − 1)/2, cy = (height − 1)/2.
+
+The primary method (see TileObserver) measures the grid's phase locally in blocks of a
+grid-aligned resampling of the frame and fits one smooth phase model (offset, scale, rotation,
+perspective) to them, evaluated at the principal point: so lens and tilt errors, which vanish at
+the principal point, hardly bias y, and the fit's residuals give the bound. `estimate_px_per_tile`
+(the `tileloc calibrate` command) finds the grid period of an image.
 """
 
 from __future__ import annotations
@@ -238,10 +244,14 @@ def _check_image(gray: object, camera: CameraModel) -> np.ndarray:
 # ==================================================================================================
 # The observer
 # ==================================================================================================
+# The frame is downsampled (area average) by the largest integer step that keeps a tile at least
+# this many working pixels: cost falls with the square of the step, precision hardly (it comes
+# from the number of grout pixels, not their size).
+_MIN_WORK_PERIOD_PX = 48
 _BANDS = 4  # blocks per axis of the rotated frame for the local-phase fit
-# Relative change of the smoothed illumination per (quarter-resolution) pixel above which pixels
-# are treated as a shadow edge; lighting gradients and vignetting stay well below it.
-_SHADING_EDGE_PER_PX = 0.01
+# Relative change per tile of the illumination (smoothed over half a tile) above which pixels are
+# treated as a shadow edge; the lighting gradients and vignetting of the robustness set stay below.
+_SHADING_EDGE_PER_TILE = 0.13
 # Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
 _BOUND_K = 8.0
 _BOUND_FLOOR_PX = 0.2
@@ -257,23 +267,13 @@ _MAX_HEADING_STEP_RAD = math.radians(0.6)
 _MIN_BLOCKS = 6
 
 
-@dataclass
-class _Frame:
-    """The frame resampled for the estimators: float32, downsampled by `step`, lens removed."""
-
-    img: np.ndarray
-    step: int  # full-resolution pixels per working pixel
-    cx: float  # principal point in working pixels
-    cy: float
-
-
 class TileObserver:
     """Estimates the tile parameters y of a view (see the module docstring).
 
     method="primary": orientation mod π/2 from the 4th-power gradient structure tensor, then the frame
     is resampled into a grid-aligned frame where one tile is an integer number of pixels; directional
-    gradient energy is folded modulo the period in 3×3 blocks, each block's fundamental phase gives
-    the local grid phase, and one weighted least-squares fit of all 18 local phases gives y1, y2 at
+    gradient energy is folded modulo the period in 4×4 blocks, each block's fundamental phase gives
+    the local grid phase, and one robust weighted least-squares fit of all 32 local phases gives y1, y2 at
     the principal point, the heading correction, and from its residuals the bound.
     method="hough": the original pipeline (Laplacian, Canny, morphology, HoughLinesP, 4α orientation,
     bags of lines) with its defects fixed: circular mean of signed offsets (so the two Canny edges of
@@ -291,7 +291,7 @@ class TileObserver:
         self.method = method
         self.bound_scale = float(bound_scale)
         s = camera.px_per_tile
-        self._step = 2 if s >= 40 else 1
+        self._step = max(1, int(s // _MIN_WORK_PERIOD_PX))
         self._period = max(8, int(round(s / self._step)))
         st = self._step
         off = (st - 1) / 2.0
@@ -306,9 +306,6 @@ class TileObserver:
                 ((ud - off) / st).astype(np.float32),
                 ((vd - off) / st).astype(np.float32),
             )
-        border = np.zeros((self._hj, self._wj), np.uint8)
-        border[2:-2, 2:-2] = 255
-        self._valid = border
 
     # ----------------------------------------------------------------------------------------------
     def observe(self, gray: np.ndarray) -> Observation | None:
@@ -320,6 +317,9 @@ class TileObserver:
 
     def _working(self, img: np.ndarray) -> np.ndarray:
         if self._step > 1:
+            # Crop to a multiple of the step so that the working pixel grid is exactly step× coarser.
+            st = self._step
+            img = img[: self._hj * st, : self._wj * st]
             work = cv2.resize(img, (self._wj, self._hj), interpolation=cv2.INTER_AREA)
         else:
             work = img
@@ -443,12 +443,14 @@ class TileObserver:
         attenuated ~150×) but keeps illumination; where that changes by more than a few percent
         per pixel, the pixels are dropped (the NaN propagates through the derivatives).
         """
-        q = cv2.resize(work, (work.shape[1] // 2, work.shape[0] // 2), interpolation=cv2.INTER_AREA)
-        sm = cv2.GaussianBlur(q.astype(np.float32), (0, 0), self._period / 4.0)
-        gx = cv2.Scharr(sm, cv2.CV_32F, 1, 0, scale=1.0 / 16)
-        gy = cv2.Scharr(sm, cv2.CV_32F, 0, 1, scale=1.0 / 16)
+        f = 4  # at 1/4 of the working resolution: a tile is still ≥ 10 pixels there
+        low = cv2.resize(work, (work.shape[1] // f, work.shape[0] // f), interpolation=cv2.INTER_AREA)
+        p_low = self._period / f
+        sm = cv2.GaussianBlur(low.astype(np.float32), (0, 0), p_low / 2.0)
+        gx = cv2.Scharr(sm, cv2.CV_32F, 1, 0, scale=1.0 / 32)  # d/dx per low-resolution pixel
+        gy = cv2.Scharr(sm, cv2.CV_32F, 0, 1, scale=1.0 / 32)
         rel = cv2.magnitude(gx, gy) / (sm + np.float32(4.0))
-        edge = (rel > np.float32(_SHADING_EDGE_PER_PX)).astype(np.uint8)
+        edge = (rel > np.float32(_SHADING_EDGE_PER_TILE / p_low)).astype(np.uint8)
         if not edge.any():
             return jf
         edge = cv2.dilate(edge, np.ones((3, 3), np.uint8))
@@ -465,7 +467,7 @@ class TileObserver:
         coherence: float,
         spread: float,
     ) -> tuple[Observation, float] | None:
-        """Weighted robust LS of the 2×9 local phases (tile units; q_n, q_t block moments in tiles):
+        """Weighted robust LS of the 2×16 local phases (tile units; q_n, q_t block moments in tiles):
 
             family 1: Y1_b = Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2]
             family 2: Y2_b = Y2 + α2·E[q2] + δ·E[q1] − g1·E[q1·q2] − g2·E[q2²]
