@@ -18,6 +18,7 @@ Public API (what the localizer node calls)
 ``on_observation(stamp_ns, y, bound)``            y = canonical tile parameters (y1, y2, y3) from
                                                   vision, bound = their half-widths (b1, b2, b3).
 ``predict_to(stamp_ns)``                          advance without a measurement (e.g. after a resume).
+``shift_time(delta_ns)``                          the input clock stepped: move the state's time with it.
 ``estimate() -> Estimate``                        hypotheses with support, hull, point, status, counters.
 ``to_dict()`` / ``Localizer.from_dict(d)``        the full state as plain JSON-able data.
 
@@ -443,6 +444,22 @@ class Localizer:
             return InputStatus.INVALID
         status = self._advance(stamp_ns)
         return InputStatus.APPLIED if status is InputStatus.DELAYED else status
+
+    def shift_time(self, delta_ns: int) -> None:
+        """Re-express the state in a clock shifted by delta_ns (the input clock stepped).
+
+        The set does not change; its time and the input history (last odometry sample, integrated
+        spans) move with the clock, so the next inputs, stamped in the new time base, are neither
+        stale nor predicted over a phantom gap. The caller decides how much real time the step hid
+        and puts it into delta_ns (e.g. one input period): that part is predicted as usual.
+        """
+        delta = _stamp(delta_ns)
+        if delta is None or self._t_ns is None:
+            return
+        self._t_ns += delta
+        if self._odo is not None:
+            self._odo = (self._odo[0] + delta, *self._odo[1:])
+        self._spans = deque((a + delta, b + delta, *rest) for a, b, *rest in self._spans)  # type: ignore[misc]
 
     # -- output --------------------------------------------------------------------------------
 
