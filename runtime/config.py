@@ -80,6 +80,9 @@ class CompassConfig(Section):
     bias_rad: float = 0.0
     # Guaranteed half-width of |measured − true heading| the localizer assumes.
     bound_rad: Pos = 0.02
+    # Age of a heading when it is stamped (device sampling to driver receive): the localizer widens
+    # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading.
+    latency_s: NonNeg = 0.01
 
 
 class OdometryConfig(Section):

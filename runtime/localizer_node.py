@@ -19,15 +19,18 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tileloc.localizer import Estimate as CoreEstimate
 from tileloc.localizer import InputStatus, Localizer
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
 from tileloc.runtime.models import camera_model, localizer_params
-from tileloc.runtime.node import Context, Node
+from tileloc.runtime.node import Context, Input, Node
 from tileloc.vision import TileObserver
 
 _INF = math.inf
+GYRO_FRESH_NS = 100_000_000  # a compass turn rate this close to an odometry stamp checks it for slip
 
 
 def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
@@ -61,7 +64,10 @@ class LocalizerNode(Node):
     inputs = {
         "camera/image": "on_image",
         "sensors/compass": "on_compass",
-        "sensors/odometry": "on_odometry",
+        # Odometry is integrated, not sampled: every sample narrows the inputs between two stamps, so
+        # after a stall (link loss, a slow frame) the backlog is worked through in order, not
+        # dropped for the newest (which would leave a long span to the a-priori bounds).
+        "sensors/odometry": Input("on_odometry", latest=False, depth=256),
     }
     outputs = ("state/observation", "state/estimate")
     tick_hz = 20.0
@@ -76,6 +82,12 @@ class LocalizerNode(Node):
         self._last_estimate_ns: int | None = None
         self._last_saved_ns: int | None = None
         self._last_image_ns = 0
+        self._last_pixels: Any = None
+        self._gyro: tuple[int, float] | None = None  # (stamp_ns, rate_rad_s) of the newest compass
+        # A clock step is assumed to hide at most this much real time (two periods of the slowest
+        # input of a running node); that much is predicted, the rest of the step is a re-basing.
+        rates_hz = (config.camera.fps, config.compass.rate_hz, config.odometry.rate_hz)
+        self._step_gap_ns = int(2e9 / min(rates_hz))
 
     # -- start and persistence -------------------------------------------------------------------
     def _initial(self) -> Localizer:
@@ -119,29 +131,81 @@ class LocalizerNode(Node):
         if status not in (InputStatus.APPLIED, InputStatus.DELAYED):
             self.ctx.count(f"{kind}_{status.value}")
 
+    def _clock_step(self, stamp_ns: int) -> None:
+        """Re-base the state when the robot's clock stepped back (not when one message is late).
+
+        A late message is older than the state but the node's own clock is not; after a backward
+        step both are (they are one clock on the robot), and every input would be refused as stale
+        until the clock caught up again (for a step of an hour, an hour blind). Then the state moves
+        to the new time base (`Localizer.shift_time`) with one `_step_gap_ns` to predict over.
+        """
+        t = self.loc.stamp_ns
+        lag_ns = self.config.localizer.max_latency_s * 1e9
+        if t is None or t - stamp_ns <= lag_ns:
+            return
+        now = self.ctx.now_ns()
+        if t - now <= lag_ns:
+            return
+        delta = max(min(stamp_ns, now) - self._step_gap_ns, 0) - t
+        self.loc.shift_time(delta)
+        self._last_image_ns = max(self._last_image_ns + delta, 0)
+        if self._last_estimate_ns is not None:
+            self._last_estimate_ns += delta
+        if self._last_saved_ns is not None:
+            self._last_saved_ns += delta
+        self.ctx.count("clock_steps")
+        self.ctx.log.warning(
+            "clock", f"localizer: the clock stepped back {-delta / 1e9:.3f} s: state re-based"
+        )
+
     def on_compass(self, msg: m.Compass) -> None:
-        bound = max(self.config.compass.bound_rad, msg.accuracy_rad)
+        self._clock_step(msg.stamp_ns)
+        c = self.config.compass
+        # The heading was sampled up to latency_s before its stamp: while turning it is that stale.
+        bound = max(c.bound_rad, msg.accuracy_rad) + abs(msg.rate_rad_s) * c.latency_s
+        self._gyro = (msg.stamp_ns, msg.rate_rad_s)
         self._account("compass", self.loc.on_compass(msg.stamp_ns, msg.heading_rad, bound))
 
     def on_odometry(self, msg: m.Odometry) -> None:
+        self._clock_step(msg.stamp_ns)
         odo = self.config.odometry
         speed_bound = msg.speed_bound_m_s or odo.bound_abs_m_s + odo.bound_rel * abs(msg.speed_m_s)
         turn_bound = (
             2 * speed_bound / self.config.robot.track_width_eff_m
             + self.config.localizer.turn_rate_bound_rel * abs(msg.turn_rate_rad_s)
         )
+        gyro = self._gyro
+        # rate_rad_s = 0.0 is the wire's "no gyro" (the field's default, and the CAN driver's when
+        # the SBG rate is stale): no check then.
+        if gyro is not None and gyro[1] != 0.0 and abs(msg.stamp_ns - gyro[0]) <= GYRO_FRESH_NS:
+            # Wheel slip on one side shows as a turn rate the gyro does not see: a side spinning by dv
+            # misreports the turn by dv/track and the speed by dv/2. Widen both bounds by what the
+            # disagreement implies (never narrow them: the gyro is only trusted to reveal slip).
+            slip_rad_s = abs(msg.turn_rate_rad_s - gyro[1])
+            speed_bound += 0.5 * slip_rad_s * self.config.robot.track_width_eff_m
+            turn_bound += slip_rad_s
         status = self.loc.on_odometry(
             msg.stamp_ns, msg.speed_m_s, msg.turn_rate_rad_s, speed_bound, turn_bound
         )
         self._account("odometry", status)
 
     def on_image(self, msg: m.Image) -> None:
+        self._clock_step(msg.stamp_ns)
         if msg.stamp_ns <= self._last_image_ns:
             self.ctx.count("image_out_of_order")  # a replayed or duplicated frame
             return
         self._last_image_ns = msg.stamp_ns
+        pixels, previous = msg.pixels, self._last_pixels
+        self._last_pixels = pixels
+        if previous is not None and previous.shape == pixels.shape and np.array_equal(previous, pixels):
+            # Bit-identical to the last frame: a real sensor's noise never repeats, so this is a stuck
+            # pipeline re-sending an old view with a new stamp, a wrong observation. Predict instead.
+            self.ctx.count("image_frozen")
+            self.loc.predict_to(max(msg.stamp_ns, self.loc.stamp_ns or 0))
+            self._publish(msg.stamp_ns)
+            return
         try:
-            obs = self.observer.observe(msg.pixels)
+            obs = self.observer.observe(pixels)
         except (TypeError, ValueError) as exc:  # a frame of the wrong size for this camera model
             self.ctx.count("image_unusable")
             self.ctx.log.warning("image", f"localizer: unusable frame: {exc}")

@@ -44,8 +44,11 @@ class Mailbox:
             if spec.latest:
                 if path in self._latest:
                     self._drops[path] = self._drops.get(path, 0) + 1
-                else:
-                    self._order.append(path)
+                    # The newer value takes its turn after what arrived before it: after a stall the
+                    # backlog of FIFO inputs (odometry) is older than this frame and goes first, so
+                    # the node sees its inputs in time order, not the newest frame ahead of them.
+                    self._order.remove(path)
+                self._order.append(path)
                 self._latest[path] = payload
             else:
                 q = self._queues[path]
