@@ -208,6 +208,11 @@ class CanNode(Node):
                 return
         self._drain(now)
         self._expire(now)
+        if (
+            self._next_cmd_ns - now > 2 * self._cmd_period_ns
+            or self._next_fb_ns - now > 2 * self._fb_period_ns
+        ):
+            self._clock_stepped_back(now)
         moving = self._active(now)
         if now >= self._next_cmd_ns or (self._moving and not moving):
             # A stop (deadman expiry) goes out at once, not at the next cycle.
@@ -226,9 +231,30 @@ class CanNode(Node):
                     self._send_sdo(k, self.profile.roboteq.release_index, 0, b"\x01", now)
         self._update_health(now)
 
+    def _clock_stepped_back(self, now: int) -> None:
+        """Re-anchor every time the cycle keeps on the new time base (the clock stepped back).
+
+        Otherwise no command or speed query would go out, and no odometry be published (readings
+        look older than the last one), until the clock caught up (tileloc faults: clock_step_back).
+        """
+        self.ctx.count("clock_steps")
+        self._next_cmd_ns = self._next_fb_ns = now
+        self._last_odom_ns = None
+        self._fb_outstanding = False
+        for k in self._controllers.values():
+            k.pending = dict.fromkeys(k.pending, now)
+            k.speed_rpm.clear()
+            if k.last_answer_ns is not None:
+                k.last_answer_ns = min(k.last_answer_ns, now)
+            if k.first_request_ns is not None:
+                k.first_request_ns = min(k.first_request_ns, now)
+
     def _active(self, now: int) -> bool:
         """Whether the robot may move now: a fresh command and no estop (the deadman)."""
-        return not self._estop and self._cmd_ref_ns is not None and now - self._cmd_ref_ns <= self._hold_ns
+        # A command from the future (the clock stepped back since) is not fresh: 0 <= age.
+        return (
+            not self._estop and self._cmd_ref_ns is not None and 0 <= now - self._cmd_ref_ns <= self._hold_ns
+        )
 
     def _wanted_commands(self, now: int, force_zero: bool) -> dict[str, int]:
         if force_zero or not self._active(now):
