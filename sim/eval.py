@@ -261,11 +261,10 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
     track = TruthTrack(log.truth)
     top_h = int(h * 0.6)
     if len(track):
-        xs = [track.x] + [np.array([e.x_m for e in log.estimates])]
-        ys = [track.y] + [np.array([e.y_m for e in log.estimates])]
-        allx, ally = np.concatenate(xs), np.concatenate(ys)
-        x0, x1, y0, y1 = allx.min(), allx.max(), ally.min(), ally.max()
-        span = max(x1 - x0, y1 - y0, 1e-3) * 1.1
+        top = img[:top_h]  # a view: drawing is clipped to the upper panel
+        # Framed on the truth: a lost estimate's far-away boxes must not shrink the path to a dot.
+        x0, x1, y0, y1 = track.x.min(), track.x.max(), track.y.min(), track.y.max()
+        span = max(x1 - x0, y1 - y0, 1e-3) * 1.25
         cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
         s = min(w - 40, top_h - 40) / span
 
@@ -275,14 +274,16 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
         for e in log.estimates[:: max(1, len(log.estimates) // 400)]:
             for hyp in e.hypotheses:
                 (xl, xh), (yl, yh), _ = hyp.box
-                cv2.rectangle(img, px(xl, yh), px(xh, yl), (200, 200, 255), 1)
+                if max(xh - xl, yh - yl) < span / 5:
+                    cv2.rectangle(top, px(xl, yh), px(xh, yl), (200, 200, 255), 1)
         pts = np.array([px(x, y) for x, y in zip(track.x, track.y, strict=True)], np.int32)
-        cv2.polylines(img, [pts], False, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.polylines(top, [pts], False, (0, 0, 0), 1, cv2.LINE_AA)
         for e in log.estimates[:: max(1, len(log.estimates) // 2000)]:
-            cv2.circle(img, px(e.x_m, e.y_m), 1, (0, 0, 255) if e.status == "lost" else (255, 0, 0), -1)
+            cv2.circle(top, px(e.x_m, e.y_m), 1, (0, 0, 255) if e.status == "lost" else (255, 0, 0), -1)
+        cv2.line(img, (0, top_h), (w, top_h), (120, 120, 120), 1)
         cv2.putText(
-            img,
-            "truth (black), estimates (blue; red: lost), boxes (pink)",
+            top,
+            "truth (black), estimates (blue; red: lost), boxes (pink; those over 1/5 of the frame omitted)",
             (10, 20),
             cv2.FONT_HERSHEY_SIMPLEX,
             0.5,
