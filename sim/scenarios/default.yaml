@@ -8,7 +8,9 @@ camera:
   width: 640
   height: 480
   fps: 30.0
-  px_per_tile: 160.0
+  # 120 px per tile (0.89 m of floor across 640 px), the packaged camera default. The vision
+  # (tileloc/vision.py at this writing) reads no frame at >= 140 px per tile near axis-aligned headings.
+  px_per_tile: 120.0
   noise_std: 3.0
   blur_px: 0.7
 compass:
