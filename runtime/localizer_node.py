@@ -30,7 +30,8 @@ from tileloc.runtime.node import Context, Input, Node
 from tileloc.vision import TileObserver
 
 _INF = math.inf
-GYRO_FRESH_NS = 100_000_000  # a compass turn rate this close to an odometry stamp checks it for slip
+GYRO_FRESH_NS = 100_000_000
+IMAGE_HOLD_S = 0.1  # longest a frame waits for the odometry up to its stamp (node time)  # a compass turn rate this close to an odometry stamp checks it for slip
 
 
 def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
@@ -88,6 +89,11 @@ class LocalizerNode(Node):
         # input of a running node); that much is predicted, the rest of the step is a re-basing.
         rates_hz = (config.camera.fps, config.compass.rate_hz, config.odometry.rate_hz)
         self._step_gap_ns = int(2e9 / min(rates_hz))
+        # A frame further ahead of the newest odometry than three odometry periods waits for it.
+        self._hold_gap_ns = int(3e9 / config.odometry.rate_hz)
+        self._held: tuple[m.Image, int] | None = None  # (frame, node time it was held at)
+        self._last_odometry_ns: int | None = None
+        self._odometry_absent = False  # a held frame was released without odometry: hold no more
 
     # -- start and persistence -------------------------------------------------------------------
     def _initial(self) -> Localizer:
@@ -153,6 +159,8 @@ class LocalizerNode(Node):
             self._last_estimate_ns += delta
         if self._last_saved_ns is not None:
             self._last_saved_ns += delta
+        if self._last_odometry_ns is not None:
+            self._last_odometry_ns += delta
         self.ctx.count("clock_steps")
         self.ctx.log.warning(
             "clock", f"localizer: the clock stepped back {-delta / 1e9:.3f} s: state re-based"
@@ -188,9 +196,35 @@ class LocalizerNode(Node):
             msg.stamp_ns, msg.speed_m_s, msg.turn_rate_rad_s, speed_bound, turn_bound
         )
         self._account("odometry", status)
+        self._last_odometry_ns = max(msg.stamp_ns, self._last_odometry_ns or 0)
+        self._odometry_absent = False
+        if self._held is not None and self._held[0].stamp_ns - self._last_odometry_ns <= self._hold_gap_ns:
+            msg_held, self._held = self._held[0], None
+            self._take_image(msg_held)
 
     def on_image(self, msg: m.Image) -> None:
+        """Take a frame, or hold it while the odometry up to its stamp is still on its way.
+
+        Zenoh keeps each publisher's order, not the order between publishers: after a stall (link
+        loss) the newest frame can arrive before the odometry backlog of the same seconds. Taken at
+        once, it would be predicted over the whole gap with the a-priori bounds and the backlog then
+        refused as old. So a frame more than `_hold_gap_ns` ahead of the newest odometry waits for
+        it, at most until the next frame or `IMAGE_HOLD_S` of node time (an odometry dropout).
+        """
         self._clock_step(msg.stamp_ns)
+        held, self._held = self._held, None
+        if held is not None:
+            # A newer frame came and the odometry did not: it is absent (a dropout), not in flight.
+            self._odometry_absent = True
+            self._take_image(held[0])
+        last_odo = self._last_odometry_ns
+        if not self._odometry_absent and last_odo is not None and msg.stamp_ns - last_odo > self._hold_gap_ns:
+            self.ctx.count("image_held")
+            self._held = (msg, self.ctx.now_ns())
+            return
+        self._take_image(msg)
+
+    def _take_image(self, msg: m.Image) -> None:
         if msg.stamp_ns <= self._last_image_ns:
             self.ctx.count("image_out_of_order")  # a replayed or duplicated frame
             return
@@ -229,6 +263,10 @@ class LocalizerNode(Node):
 
     def tick(self) -> None:
         """Without frames, publish the predicted set at predict_period_s so consumers see it grow."""
+        if self._held is not None and self.ctx.now_ns() - self._held[1] >= IMAGE_HOLD_S * 1e9:
+            msg_held, self._held = self._held[0], None
+            self._odometry_absent = True
+            self._take_image(msg_held)
         stamp = self.loc.stamp_ns
         if stamp is None:
             return

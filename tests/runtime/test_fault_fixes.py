@@ -108,3 +108,31 @@ def test_mailbox_hands_a_replaced_latest_value_after_older_queued_inputs() -> No
         out.append(item)
     assert out == [("odo", b"o1"), ("odo", b"o2"), ("img", b"i2")]
     assert drops == [("img", 1)]
+
+
+def test_a_frame_ahead_of_the_odometry_waits_for_the_backlog() -> None:
+    # After a link stall the newest frame may arrive before the odometry of the same seconds.
+    ls, host = _rig()
+    loc = host.node.loc
+    for k in range(1, 51):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    gaps = loc.counters.gaps
+    pixels = np.random.default_rng(2).integers(0, 256, (48, 64), dtype=np.uint8)
+    _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=3 * NS, width=64, height=48), pixels))
+    assert host.detail.get("image_held") == 1 and loc.stamp_ns == NS  # not taken yet
+    for k in range(51, 151):  # the backlog, in order
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    assert loc.stamp_ns >= 3 * NS  # the frame was taken once the odometry reached it
+    assert loc.counters.gaps == gaps  # every span bracketed by samples: no a-priori prediction
+    assert "odometry_stale" not in host.detail
+
+
+def test_without_odometry_a_held_frame_is_taken_after_the_hold() -> None:
+    ls, host = _rig()
+    _send(ls, "sensors/odometry", _odo(NS // 50))
+    pixels = np.random.default_rng(3).integers(0, 256, (48, 64), dtype=np.uint8)
+    ls.run_for(1.0)
+    _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=ls.now_ns, width=64, height=48), pixels))
+    assert host.detail.get("image_held") == 1
+    ls.run_for(0.2)  # the tick takes it after IMAGE_HOLD_S
+    assert host.node._held is None and host.node.loc.stamp_ns >= NS
