@@ -13,11 +13,15 @@ Figures (per scenario; `None` where a figure has no data):
 - `max_time_lost_s`: the longest stretch (log time) without a `tracking` estimate after the first
   one: silence, `ambiguous` and `lost` all count as lost;
 - `recovery_time_s`: fault end → first `tracking` estimate whose best box (most supported, larger
-  of its x/y sides) is at most 2x the median of the pre-fault tracking estimates;
+  of its x/y sides) is at most 2x the median of the pre-fault tracking estimates, and after which
+  every estimate of the next second is `tracking` too;
 - `messages_rejected`: every payload or input refused and counted: decode/handler rejections of all
   nodes plus the nodes' own stamp/plausibility counters (image_out_of_order, *_stale, bad_frame:*...);
 - `peak_memory_mb`: VmHWM of /proc/<pid>/status: the suite's own process in fast mode (reset before
   each scenario through /proc/self/clear_refs), per node for real processes.
+
+Scenarios whose fault only breaks tracking (odometry lost: the tile index is not observable)
+still require enclosure_rate = 1.0 (`must_enclose`).
 
 "survived" for a scenario whose fault leaves the method's assumptions intact: no node died, no
 handler raised, enclosure_rate = 1.0, recovered within the scenario's limit, and the fault showed in
@@ -66,7 +70,8 @@ from tileloc.sim import eval as ev
 
 NS = 1_000_000_000
 SETTLE_S = 1.0  # the first second of a run (prior → first contractions) is not a pre-fault reference
-RECOVERY_LIMIT_S = 1.0  # issue 9: re-lock within 1 s of good frames returning
+RECOVERY_LIMIT_S = 1.0
+STAY_NS = NS  # recovered = tracking (and narrow) from then on for at least this long  # issue 9: re-lock within 1 s of good frames returning
 # Localizer/driver counters that mean "an input was refused" (health.detail), by name pattern.
 REJECTION_COUNTERS = (
     "image_out_of_order",
@@ -180,8 +185,12 @@ def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end
             if fault_start_ns <= t <= fault_end_ns
         }
         if pre_median is not None:
+            timeline = list(zip(log_ns.tolist(), ests, strict=True))
             for t, e in tracking:
-                if t >= fault_end_ns and best_width_m(e) <= 2.0 * pre_median:
+                if t < fault_end_ns or best_width_m(e) > 2.0 * pre_median:
+                    continue
+                # Back, and staying back: a single tracking estimate between ambiguous ones is not it.
+                if all(x.status == "tracking" for tt, x in timeline if t <= tt <= t + STAY_NS):
                     recovery = (t - fault_end_ns) / NS
                     break
     return Score(
