@@ -59,7 +59,7 @@ class CameraConfig(Section):
     width: PosInt = 640
     height: PosInt = 480
     fps: Pos = 30.0
-    px_per_tile: Pos = 160.0
+    px_per_tile: Pos = 120.0
     noise_std: NonNeg = 3.0
     blur_px: NonNeg = 0.7
     # Pinhole intrinsics [fx, fy, cx, cy] in px and OpenCV distortion [k1, k2, p1, p2, k3];

@@ -18,10 +18,16 @@ compass:
   noise_std_rad: 0.002
   bias_rad: 0.0
 odometry:
-  rate_hz: 50.0
+  # Roboteq speed queries at 100 Hz: the speed between two samples is bracketed twice as tightly.
+  rate_hz: 100.0
   noise_std_m_s: 0.005
   slip: 0.02
   quantum_m_s: 0.001
+  # Guaranteed |speed error| ≤ 0.015 m/s + 8 % (noise of the two-wheel mean is 0.0035 m/s σ).
+  bound_abs_m_s: 0.015
+localizer:
+  # The simulated Saturn does not slide sideways; keep a small margin.
+  slip_m_s: 0.005
 sim:
   scenario: default
   camera:
