@@ -480,7 +480,11 @@ def _wheel_slip(factor: float, both: bool = False) -> Callable[[Rig], None]:
     return install
 
 
-TRACKING_NEEDS_ODOMETRY = "tracking tile crossings needs odometry between frames (core: the error between two observations must stay below half a tile); with the a-priori speed bound runs of unreadable frames split the set across tiles: enclosure holds, status ambiguous, tracking is not regained"
+TRACKING_NEEDS_ODOMETRY = (
+    "tracking tile crossings needs odometry between frames (core: the error between two observations "
+    "must stay below half a tile); with the a-priori speed bound a run of unreadable frames can split "
+    "the set across tiles, and then it stays ambiguous (enclosure holds, tracking is not regained)"
+)
 
 
 SENSOR_PATHS = ("camera/image", "sensors/compass", "sensors/odometry")
@@ -1184,7 +1188,9 @@ def run_link_loss(quick: bool) -> ScenarioResult:
         ("FAILED: " + "; ".join(why) + "; " if why else "")
         + f"router process stopped {stall_s:g} s; estimates never went back in time ({len(stamps)} checked); "
         f"localizer input counters {counters or 'none'}, dropped by the mailbox {dropped or 'none'}; "
-        f"recovery {recs[0] if recs else None} s; excluded {sc.excluded}/{sc.frames}"
+        f"recovery {recs[0] if recs else None} s"
+        + ("" if recs and recs[0] is not None else " (tracking not regained after the stall)")
+        + f"; excluded {sc.excluded}/{sc.frames}"
     )
     return ScenarioResult(
         "zenoh_link_loss", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
