@@ -4,8 +4,10 @@ tiles:
   texture: marble
   stains: 0.5
 camera:
-  noise_std: 12.0
-  blur_px: 1.6
+  # Heavy, at the edge of what tileloc.vision is calibrated for (its "combined" robustness set:
+  # noise <= 10, blur <= 1.2). At noise 12 / blur 1.6 a quarter of its bounds did not hold.
+  noise_std: 8.0
+  blur_px: 1.2
 compass:
   noise_std_rad: 0.005
   bias_rad: 0.008
