@@ -251,7 +251,9 @@ _MIN_WORK_PERIOD_PX = 48
 _BANDS = 4  # blocks per axis of the rotated frame for the local-phase fit
 # Relative change per tile of the illumination (smoothed over half a tile) above which pixels are
 # treated as a shadow edge; the lighting gradients and vignetting of the robustness set stay below.
-_SHADING_EDGE_PER_TILE = 0.13
+_SHADING_EDGE_PER_TILE = 0.2
+# Grey-level offset of the log image (keeps log finite and the noise of near-black pixels bounded).
+_LOG_OFFSET = 8.0
 # Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
 _BOUND_K = 8.0
 _BOUND_FLOOR_PX = 0.2
@@ -299,6 +301,7 @@ class TileObserver:
         self._cx, self._cy = (cx - off) / st, (cy - off) / st
         self._wj, self._hj = camera.width // st, camera.height // st
         self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
+        self._slope_cache: dict[tuple[object, ...], np.ndarray] = {}
         if not camera.is_pinhole_affine:
             v, u = np.mgrid[0 : self._hj, 0 : self._wj].astype(np.float64)
             ud, vd = camera.distort_px(u * st + off, v * st + off)
@@ -353,7 +356,7 @@ class TileObserver:
         mean, spread = float(mean_sd[0][0, 0]), float(mean_sd[1][0, 0])
         if spread < 2.0 or mean < 8.0 or mean > 247.0:
             return None  # blank, black or saturated
-        jf = self._mask_shading_edges(work, work.astype(np.float32))
+        jf = self._mask_shading_edges(work)
         # 1. Orientation mod π/2: Σ (gu + i·gv)⁴/|g|² has argument 4·θ for both line families
         #    (weight |g|²: |g|⁴ lets a few aliased strong edges dominate). Scharr derivatives: far
         #    more isotropic than Sobel once angles are multiplied by 4. Needs to be within ~1°
@@ -422,42 +425,93 @@ class TileObserver:
         cv2.patchNaNs(e1, 0.0)
         cv2.patchNaNs(e2, 0.0)
         # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns. Per-row
-        #    (per-column) sums within each band are matrix products with band indicators (BLAS).
-        col_edges = np.linspace(0, wr, _BANDS + 1).astype(int)
-        row_edges = np.linspace(0, hr, _BANDS + 1).astype(int)
-        ind_c = _indicator(col_edges)
-        ind_r = _indicator(row_edges)
+        #    (per-column) sums within each tangent band are matrix products with band indicators
+        #    (BLAS). Each family has its own layout (see _family_edges): a block must hold a whole
+        #    period along the fold but may be narrow across it, so a camera that sees only two or
+        #    three tiles along one axis still gives each family enough blocks.
+        fold_r, tan_c = _family_edges(hr, wr, p)  # family 1: row bands (fold) × column bands
+        fold_c, tan_r = _family_edges(wr, hr, p)  # family 2: column bands (fold) × row bands
         inv255 = np.float32(1.0 / 255.0)
-        fam1 = _fold_blocks(e1 @ ind_c, (mask @ ind_c) * inv255, row_edges, rc, p)
-        fam2 = _fold_blocks(e2.T @ ind_r, (mask.T @ ind_r) * inv255, col_edges, cc, p)
-        mom = _block_moments(valid, row_edges, col_edges, rc, cc)
-        fam1 += _moment_views(mom, False)
-        fam2 += _moment_views(mom, True)
+        ind_c = _indicator(tan_c)
+        ind_r = _indicator(tan_r)
+        fam1 = _fold_blocks(e1 @ ind_c, (mask @ ind_c) * inv255, fold_r, rc, p)
+        fam2 = _fold_blocks(e2.T @ ind_r, (mask.T @ ind_r) * inv255, fold_c, cc, p)
+        fam1 += _moment_views(_block_moments(valid, fold_r, tan_c, rc, cc), False)
+        fam2 += _moment_views(_block_moments(valid, tan_r, fold_c, rc, cc), True)
         return self._fit(fam1, fam2, theta0, coherence, spread)
 
-    def _mask_shading_edges(self, work: np.ndarray, jf: np.ndarray) -> np.ndarray:
-        """NaN out the pixels near a sharp change of illumination (the edge of a shadow).
+    def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
+        """The log image of the working frame, NaN near a sharp change of illumination.
 
-        A shadow edge is one step edge with the contrast of a grout line; folded over a block it
-        biases the block's phase. Smoothing over half a tile removes the grid (its fundamental is
-        attenuated ~150×) but keeps illumination; where that changes by more than a few percent
-        per pixel, the pixels are dropped (the NaN propagates through the derivatives).
+        Log: a multiplicative illumination (lighting gradient, vignetting, exposure, a shadow)
+        becomes additive and its slow changes hardly enter the gradient energy, so the energy of
+        a grout line is the same in and out of a shadow. Without that a block half in the shadow
+        weighs its two parts 5:1 and, where the shadow edge runs obliquely across the block, the
+        mix of bright and dark pixels differs from one phase bin to the next: a sawtooth over the
+        bins whose fundamental biases the phase, alike in neighbouring blocks (so the residuals
+        do not show it).
+
+        A shadow edge is a step edge with the contrast of a grout line; folded over a block it
+        biases the block's phase, so its pixels are dropped (the NaN propagates through the
+        derivatives). It is told from smooth illumination by its *local* slope: the slope of
+        the log frame at half a tile (which removes the grid) against the slope at 1.5 tiles.
+        They agree for a lighting gradient and for vignetting (nearly quadratic in log), however
+        steep, and differ by ~0.3–0.5 per tile at a shadow's edge. (A plain threshold on the
+        slope mistook the dark corners of a vignetted frame for edges and masked most of a harsh
+        frame.) The slopes are local linear regressions in a Gaussian window, computed by
+        normalised convolution, so they stay unbiased at the frame's border.
         """
         f = 4  # at 1/4 of the working resolution: a tile is still ≥ 10 pixels there
-        low = cv2.resize(work, (work.shape[1] // f, work.shape[0] // f), interpolation=cv2.INTER_AREA)
+        h, w = work.shape[0] // f, work.shape[1] // f
+        low = cv2.resize(work, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
         p_low = self._period / f
-        sm = cv2.GaussianBlur(low.astype(np.float32), (0, 0), p_low / 2.0)
-        gx = cv2.Scharr(sm, cv2.CV_32F, 1, 0, scale=1.0 / 32)  # d/dx per low-resolution pixel
-        gy = cv2.Scharr(sm, cv2.CV_32F, 0, 1, scale=1.0 / 32)
-        rel = cv2.magnitude(gx, gy) / (sm + np.float32(4.0))
-        edge = (rel > np.float32(_SHADING_EDGE_PER_TILE / p_low)).astype(np.uint8)
-        if not edge.any():
-            return jf
-        edge = cv2.dilate(edge, np.ones((3, 3), np.uint8))
-        big = cv2.resize(edge, (jf.shape[1], jf.shape[0]), interpolation=cv2.INTER_NEAREST)
-        out = jf.copy()
-        out[big.astype(bool)] = np.nan
-        return out
+        ll = np.log(low + _LOG_OFFSET)
+        s_fine = self._local_slope(ll, p_low / 2.0)
+        # The wide window at a further 1/4 resolution (it only sees changes over tiles).
+        h2, w2 = max(h // 4, 2), max(w // 4, 2)
+        ll2 = cv2.resize(ll, (w2, h2), interpolation=cv2.INTER_AREA)
+        s_wide = self._local_slope(ll2, 1.5 * p_low * w2 / w) * (w2 / w)
+        s_wide = cv2.resize(s_wide, (w, h), interpolation=cv2.INTER_LINEAR)
+        dev = np.hypot(s_fine[..., 0] - s_wide[..., 0], s_fine[..., 1] - s_wide[..., 1]) * p_low  # /tile
+        jf = cv2.log(work.astype(np.float32) + np.float32(_LOG_OFFSET))
+        edge = (dev > _SHADING_EDGE_PER_TILE).astype(np.uint8)
+        if edge.any():
+            edge = cv2.dilate(edge, np.ones((3, 3), np.uint8))
+            big = cv2.resize(edge, (jf.shape[1], jf.shape[0]), interpolation=cv2.INTER_NEAREST)
+            jf[big.astype(bool)] = np.nan
+        return jf
+
+    def _local_slope(self, img: np.ndarray, sigma: float) -> np.ndarray:
+        """(H, W, 2) slope (d/dx, d/dy per pixel) of the local linear fit in a Gaussian window.
+
+        Normalised convolution with zero padding: the window's moments of the frame's support
+        depend only on the shape and sigma (cached); the frame enters through three blurs.
+        """
+        key = (img.shape, round(sigma, 6))
+        inv = self._slope_cache.get(key)
+        hh, ww = img.shape
+        yy, xx = np.mgrid[0:hh, 0:ww].astype(np.float64)
+        xx -= (ww - 1) / 2.0
+        yy -= (hh - 1) / 2.0
+
+        def blur(a: np.ndarray) -> np.ndarray:
+            return cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+
+        if inv is None:
+            one = np.ones_like(xx)
+            m = [blur(one), blur(xx), blur(yy), blur(xx * xx), blur(xx * yy), blur(yy * yy)]
+            mat = np.stack(
+                [
+                    np.stack([m[0], m[1], m[2]], -1),
+                    np.stack([m[1], m[3], m[4]], -1),
+                    np.stack([m[2], m[4], m[5]], -1),
+                ],
+                -2,
+            )
+            inv = np.linalg.inv(mat)[..., 1:, :]  # only the slope rows
+            self._slope_cache[key] = inv
+        rhs = np.stack([blur(img), blur(img * xx), blur(img * yy)], -1)
+        return np.einsum("hwij,hwj->hwi", inv, rhs)
 
     def _fit(
         self,
@@ -479,7 +533,6 @@ class TileObserver:
         p = float(self._period)
         phase1, amp1, _, n1, t1, nn1, nt1, tt1 = (a.ravel() for a in fam1)
         phase2, amp2, _, n2, t2, nn2, nt2, tt2 = (a.ravel() for a in fam2)
-        nb = phase1.size
         if min(int((amp1 > 0).sum()), int((amp2 > 0).sum())) < _MIN_BLOCKS:
             return None  # too little of the grid visible (occlusion, shadow) for the 7-parameter fit
         w = np.concatenate([amp1**2, amp2**2])
@@ -488,16 +541,16 @@ class TileObserver:
         ref1 = _circ_mean(phase1, amp1**2)
         ref2 = _circ_mean(phase2, amp2**2)
         obs = np.concatenate([_wrap_half_arr(phase1 - ref1), _wrap_half_arr(phase2 - ref2)])
-        z = np.zeros(nb)
-        o = np.ones(nb)
+        z1, o1 = np.zeros(phase1.size), np.ones(phase1.size)
+        z2, o2 = np.zeros(phase2.size), np.ones(phase2.size)
         p2 = p * p
         # family 1: normal q1 (n1), tangent q2 (t1); family 2: normal q2 (n2), tangent q1 (t2).
         design = np.stack(
             [
-                np.concatenate([o, z]),
-                np.concatenate([n1 / p, z]),
-                np.concatenate([z, o]),
-                np.concatenate([z, n2 / p]),
+                np.concatenate([o1, z2]),
+                np.concatenate([n1 / p, z2]),
+                np.concatenate([z1, o2]),
+                np.concatenate([z1, n2 / p]),
                 np.concatenate([-t1 / p, t2 / p]),
                 np.concatenate([-nn1 / p2, -nt2 / p2]),
                 np.concatenate([-nt1 / p2, -nn2 / p2]),
@@ -563,24 +616,42 @@ class TileObserver:
         return (b1, b2, b3)
 
 
+def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """Block layout of one line family: band edges along its fold axis and across it.
+
+    A fold band must hold at least one whole period P (up to _BANDS of them); across the fold a
+    band only has to hold a few pixels, so when few periods fit along the fold the tangent axis is
+    cut finer, keeping about _BANDS² blocks per family: the fit needs blocks spread along the
+    tangent (heading) and along the normal (scale), and its robust scale needs enough of them.
+    """
+    n_fold = max(1, min(_BANDS, fold_extent // p))
+    n_tan = max(_BANDS, -(-(_BANDS * _BANDS) // n_fold))
+    n_tan = max(1, min(n_tan, tan_extent // max(8, p // 4)))
+    return (
+        np.linspace(0, fold_extent, n_fold + 1).astype(int),
+        np.linspace(0, tan_extent, n_tan + 1).astype(int),
+    )
+
+
 def _fold_blocks(
-    rowsum: np.ndarray, rowcnt: np.ndarray, row_edges: np.ndarray, rc: int, p: int
+    rowsum: np.ndarray, rowcnt: np.ndarray, fold_edges: np.ndarray, rc: int, p: int
 ) -> tuple[np.ndarray, ...]:
     """Fold per-row band sums modulo `p` into blocks; per block the local grid phase.
 
-    `rowsum`, `rowcnt`: (rows, bands) sums of energy and of valid pixels of each row within each
-    tangent band. Returns (phase in tiles, amplitude, pixel count), each (row bands, tangent bands);
-    amplitude is the mean profile's fundamental × √pixels, i.e. proportional to the block's SNR.
-    Dividing sums by pixel counts per bin makes the fold exact for any block size (no leakage).
+    `rowsum`, `rowcnt`: (rows, tangent bands) sums of energy and of valid pixels of each row within
+    each tangent band; `fold_edges` cut the rows into fold bands. Returns (phase in tiles,
+    amplitude, pixel count), each (fold bands, tangent bands); amplitude is the mean profile's
+    fundamental × √pixels, i.e. proportional to the block's SNR. Dividing sums by pixel counts per
+    bin makes the fold exact for any block size (no leakage from the harmonics of a thin line).
     """
-    bands = row_edges.size - 1
+    nf = fold_edges.size - 1
     tb = rowsum.shape[1]
     rows = np.arange(rowsum.shape[0])
-    band = np.searchsorted(row_edges, rows, side="right") - 1
+    band = np.clip(np.searchsorted(fold_edges, rows, side="right") - 1, 0, nf - 1)
     idx = ((band * p + (rows - rc) % p)[:, None] * tb + np.arange(tb)[None, :]).ravel()
-    nbin = bands * p * tb
-    s = np.bincount(idx, weights=rowsum.ravel(), minlength=nbin).reshape(bands, p, tb)
-    c = np.bincount(idx, weights=rowcnt.ravel(), minlength=nbin).reshape(bands, p, tb)
+    nbin = nf * p * tb
+    s = np.bincount(idx, weights=rowsum.ravel(), minlength=nbin).reshape(nf, p, tb)
+    c = np.bincount(idx, weights=rowcnt.ravel(), minlength=nbin).reshape(nf, p, tb)
     count = c.sum(axis=1)
     covered = (c > 0.5).sum(axis=1)
     ok = (covered == p) & (count >= 4 * p)
@@ -611,11 +682,11 @@ def _carrier(p: int) -> np.ndarray:
 def _block_moments(
     mask: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray, rc: int, cc: int
 ) -> np.ndarray:
-    """Σ mask·q_r^i·q_c^j per block (i, j ≤ 2), as a (3·bands)² matrix [i-th band rows][j-th band cols].
+    """Σ mask·q_r^i·q_c^j per block (i, j ≤ 2), as a (3·row bands)×(3·col bands) matrix.
 
     Computed on a 2× subsampled mask: these are smooth geometric quantities.
     """
-    bands = row_edges.size - 1
+    br, bc = row_edges.size - 1, col_edges.size - 1
     ms = mask[::2, ::2].astype(np.float64)  # a common scale (255) cancels in the moments' ratios
     r_idx = np.arange(0, mask.shape[0], 2)
     c_idx = np.arange(0, mask.shape[1], 2)
@@ -623,8 +694,8 @@ def _block_moments(
     q_c = (c_idx - cc).astype(np.float64)
     rb = np.searchsorted(row_edges, r_idx, side="right") - 1
     cb = np.searchsorted(col_edges, c_idx, side="right") - 1
-    ind_r = (rb[None, :] == np.arange(bands)[:, None]).astype(np.float64)  # (bands, rows_s)
-    ind_c = (cb[:, None] == np.arange(bands)[None, :]).astype(np.float64)  # (cols_s, bands)
+    ind_r = (rb[None, :] == np.arange(br)[:, None]).astype(np.float64)  # (row bands, rows_s)
+    ind_c = (cb[:, None] == np.arange(bc)[None, :]).astype(np.float64)  # (cols_s, col bands)
     right = np.concatenate([ind_c, ind_c * q_c[:, None], ind_c * (q_c * q_c)[:, None]], axis=1)
     left = np.concatenate([ind_r, ind_r * q_r[None, :], ind_r * (q_r * q_r)[None, :]], axis=0)
     return left @ (ms @ right)
@@ -636,10 +707,10 @@ def _moment_views(mom: np.ndarray, transpose: bool) -> tuple[np.ndarray, ...]:
     Family 1 folds rows (normal = rows); family 2 (transpose=True) folds columns, its blocks indexed
     [column band, row band].
     """
-    b = mom.shape[0] // 3
+    br, bc = mom.shape[0] // 3, mom.shape[1] // 3
 
     def blk(i: int, j: int) -> np.ndarray:  # Σ q_r^i q_c^j
-        m = mom[i * b : (i + 1) * b, j * b : (j + 1) * b]
+        m = mom[i * br : (i + 1) * br, j * bc : (j + 1) * bc]
         return m.T if transpose else m
 
     m0 = np.maximum(blk(0, 0), 1e-9)
