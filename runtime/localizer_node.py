@@ -68,7 +68,7 @@ class LocalizerNode(Node):
         # Odometry is integrated, not sampled: every sample narrows the inputs between two stamps, so
         # after a stall (link loss, a slow frame) the backlog is worked through in order, not
         # dropped for the newest (which would leave a long span to the a-priori bounds).
-        "sensors/odometry": Input("on_odometry", latest=False, depth=256),
+        "sensors/odometry": Input("on_odometry", latest=False, depth=1024),
     }
     outputs = ("state/observation", "state/estimate")
     tick_hz = 20.0
@@ -209,12 +209,18 @@ class LocalizerNode(Node):
         loss) the newest frame can arrive before the odometry backlog of the same seconds. Taken at
         once, it would be predicted over the whole gap with the a-priori bounds and the backlog then
         refused as old. So a frame more than `_hold_gap_ns` ahead of the newest odometry waits for
-        it, at most until the next frame or `IMAGE_HOLD_S` of node time (an odometry dropout).
+        it, at most `IMAGE_HOLD_S` of node time (then the odometry is taken to be absent, a dropout,
+        and frames are taken at once until odometry comes again); a newer frame replaces a held one.
         """
         self._clock_step(msg.stamp_ns)
         held, self._held = self._held, None
         if held is not None:
-            # A newer frame came and the odometry did not: it is absent (a dropout), not in flight.
+            if self.ctx.now_ns() - held[1] < IMAGE_HOLD_S * 1e9:
+                # A burst (after a stall): the newer frame replaces the held one and waits in its place.
+                self.ctx.count("image_superseded")
+                self._held = (msg, held[1])
+                return
+            # Held for IMAGE_HOLD_S and the odometry did not come: it is absent (a dropout).
             self._odometry_absent = True
             self._take_image(held[0])
         last_odo = self._last_odometry_ns

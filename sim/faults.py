@@ -8,8 +8,9 @@ emulator's `faults`); real-process scenarios run `tileloc sim` / `tileloc run lo
 processes under the supervisor and do to them what happens on a robot (SIGKILL, SIGSTOP, floods).
 
 Figures (per scenario; `None` where a figure has no data):
-- `enclosure_rate`: `tileloc.sim.eval.metrics` over every estimate of the run (truth in the union of
-  the boxes), fault included;
+- `enclosure_rate`: fraction of the run's estimates (fault included) whose union of boxes holds the
+  true pose (`tileloc.sim.eval.encloses`, truth from `eval.TruthTrack`) at the estimate's `stamp_ns`,
+  the time its set holds (see `score` for why not `eval.metrics`, which scores at the frame's stamp);
 - `max_time_lost_s`: the longest stretch (log time) without a `tracking` estimate after the first
   one: silence, `ambiguous` and `lost` all count as lost;
 - `recovery_time_s`: fault end → first `tracking` estimate whose best box (most supported, larger
@@ -144,6 +145,7 @@ class Score:
     statuses_in_fault: set[str]
     max_estimate_gap_s: float | None  # longest silence between estimates (log time), fault included
     frames: int
+    eval_enclosure_rate: float | None  # eval.metrics' figure (truth at the frame's stamp)
 
 
 def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end_ns: int) -> Score:
@@ -152,7 +154,10 @@ def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end
     track = ev.TruthTrack(log.truth)
     ests = log.estimates
     log_ns = np.array(log.estimate_log_ns, dtype=np.int64)
-    stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in ests], dtype=np.int64)
+    # The set holds at the estimate's stamp_ns, which is later than its frame's image_stamp_ns when
+    # the frame was applied as a delayed measurement (the state was already past it); eval.metrics
+    # scores at image_stamp_ns, so it can call a correct set wrong there. Score at stamp_ns.
+    stamps = np.array([e.stamp_ns for e in ests], dtype=np.int64)
     covered = track.covers(stamps) if ests else np.zeros(0, dtype=bool)
     silently_wrong = excluded = 0
     if covered.any():
@@ -193,8 +198,9 @@ def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end
                 if all(x.status == "tracking" for tt, x in timeline if t <= tt <= t + STAY_NS):
                     recovery = (t - fault_end_ns) / NS
                     break
+    n_scored = int(covered.sum())
     return Score(
-        enclosure_rate=figures["enclosure_rate"],
+        enclosure_rate=None if not n_scored else 1.0 - excluded / n_scored,
         max_time_lost_s=lost_s,
         recovery_time_s=recovery,
         pre_median_width_mm=None if pre_median is None else pre_median * 1e3,
@@ -202,7 +208,8 @@ def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end
         excluded=excluded,
         statuses_in_fault=statuses,
         max_estimate_gap_s=float(gaps.max()) if len(gaps) else None,
-        frames=figures["frames"],
+        frames=n_scored,
+        eval_enclosure_rate=figures["enclosure_rate"],
     )
 
 
@@ -385,6 +392,7 @@ def run_fast_fault(fault: FastFault, quick: bool, extra_overrides: list[str] | N
         if sc.pre_median_width_mm
         else "no pre-fault width",
         f"excluded {sc.excluded}/{sc.frames}",
+        f"eval.metrics enclosure (truth at frame stamps) {sc.eval_enclosure_rate}",
         f"rejected: {_top(by)}",
         f"wall {time.perf_counter() - wall0:.0f} s",
     ]
