@@ -136,3 +136,17 @@ def test_without_odometry_a_held_frame_is_taken_after_the_hold() -> None:
     assert host.detail.get("image_held") == 1
     ls.run_for(0.2)  # the tick takes it after IMAGE_HOLD_S
     assert host.node._held is None and host.node.loc.stamp_ns >= NS
+
+
+def test_in_a_burst_a_newer_frame_replaces_the_held_one() -> None:
+    ls, host = _rig()
+    for k in range(1, 51):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    rng = np.random.default_rng(4)
+    for stamp in (2 * NS, 3 * NS):
+        pixels = rng.integers(0, 256, (48, 64), dtype=np.uint8)
+        _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=stamp, width=64, height=48), pixels))
+    assert host.detail.get("image_superseded") == 1 and host.node._held[0].stamp_ns == 3 * NS
+    for k in range(51, 151):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    assert host.node._held is None and host.node._last_image_ns == 3 * NS
