@@ -27,7 +27,9 @@ def test_direct_mode_cadences_and_truth_at_frames() -> None:
     assert [m.stamp_ns for _, m in frames] == [round(k * NS / 30) for k in range(1, 31)]
     assert all(t == m.stamp_ns for t, m in frames)  # published at its own stamp: no sim latency
     assert all(m.pixels.shape == (480, 640) for _, m in frames)
-    assert len(seen["sensors/compass"]) == 50 and len(seen["sensors/odometry"]) == 50
+    cfg = sim_config("default")
+    assert len(seen["sensors/compass"]) == round(cfg.compass.rate_hz)  # one second of each
+    assert len(seen["sensors/odometry"]) == round(cfg.odometry.rate_hz)
     truth_stamps = {m.stamp_ns for _, m in seen["sim/truth"]}
     assert {m.stamp_ns for _, m in frames} <= truth_stamps
     assert len(truth_stamps) == len(seen["sim/truth"])  # one truth per instant
