@@ -249,9 +249,15 @@ def _check_image(gray: object, camera: CameraModel) -> np.ndarray:
 # from the number of grout pixels, not their size).
 _MIN_WORK_PERIOD_PX = 48
 _BANDS = 4  # blocks per axis of the rotated frame for the local-phase fit
-# Relative change per tile of the illumination (smoothed over half a tile) above which pixels are
-# treated as a shadow edge; the lighting gradients and vignetting of the robustness set stay below.
+# Slope of the log illumination (smoothed over half a tile), per tile, above which a pixel may be
+# near a shadow edge (a 0.45 shadow gives ~0.6 at its edge, a 0.6 one ~0.4).
 _SHADING_EDGE_PER_TILE = 0.2
+# A shadow edge must also bend the illumination by this much (Hessian norm, per tile²): a step
+# does by ~0.5–0.8 within half a tile of it, a lighting gradient not at all and vignetting little.
+_SHADING_CURVATURE_PER_TILE2 = 0.3
+# Half-width of the band dropped about a shadow edge's centre line: its penumbra (up to 20 px in
+# the robustness set), the blur and the derivative kernels stay within it.
+_SHADING_EDGE_HALF_WIDTH_TILES = 0.4
 # Grey-level offset of the log image (keeps log finite and the noise of near-black pixels bounded).
 _LOG_OFFSET = 8.0
 # Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
@@ -265,8 +271,12 @@ _MAX_BOUND_DEG = 1.0
 # A heading correction beyond this triggers a second fold at the corrected orientation (the fold
 # smears lines by correction × block length); beyond it again, the frame is unreadable.
 _MAX_HEADING_STEP_RAD = math.radians(0.6)
-# Blocks (of _BANDS²) per line family with a complete fold, below which the frame is unreadable.
-_MIN_BLOCKS = 6
+# Blocks (of ~_BANDS²) with a complete fold below which the frame is unreadable: per line family
+# (each family's own intercept and scale), and in all (the 7-parameter fit and its robust scale).
+# A shadow edge along one family's lines masks a band 1–2 tiles wide that can leave that family
+# only 4–5 whole blocks: still a well-posed fit when the other family has many.
+_MIN_BLOCKS = 4
+_MIN_BLOCKS_TOTAL = 12
 
 
 class TileObserver:
@@ -436,12 +446,15 @@ class TileObserver:
         ind_r = _indicator(tan_r)
         fam1 = _fold_blocks(e1 @ ind_c, (mask @ ind_c) * inv255, fold_r, rc, p)
         fam2 = _fold_blocks(e2.T @ ind_r, (mask.T @ ind_r) * inv255, fold_c, cc, p)
-        fam1 += _moment_views(_block_moments(valid, fold_r, tan_c, rc, cc), False)
-        fam2 += _moment_views(_block_moments(valid, tan_r, fold_c, rc, cc), True)
+        mom1 = _block_moments(valid, fold_r, tan_c, rc, cc)
+        same = np.array_equal(tan_r, fold_r) and np.array_equal(fold_c, tan_c)  # one 4×4 layout
+        mom2 = mom1 if same else _block_moments(valid, tan_r, fold_c, rc, cc)
+        fam1 += _moment_views(mom1, False)
+        fam2 += _moment_views(mom2, True)
         return self._fit(fam1, fam2, theta0, coherence, spread)
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
-        """The log image of the working frame, NaN near a sharp change of illumination.
+        """The log image of the working frame, NaN along a sharp change of illumination.
 
         Log: a multiplicative illumination (lighting gradient, vignetting, exposure, a shadow)
         becomes additive and its slow changes hardly enter the gradient energy, so the energy of
@@ -449,55 +462,76 @@ class TileObserver:
         weighs its two parts 5:1 and, where the shadow edge runs obliquely across the block, the
         mix of bright and dark pixels differs from one phase bin to the next: a sawtooth over the
         bins whose fundamental biases the phase, alike in neighbouring blocks (so the residuals
-        do not show it).
+        do not show it: the harsh scenario's bound violations).
 
         A shadow edge is a step edge with the contrast of a grout line; folded over a block it
-        biases the block's phase, so its pixels are dropped (the NaN propagates through the
-        derivatives). It is told from smooth illumination by its *local* slope: the slope of
-        the log frame at half a tile (which removes the grid) against the slope at 1.5 tiles.
-        They agree for a lighting gradient and for vignetting (nearly quadratic in log), however
-        steep, and differ by ~0.3–0.5 per tile at a shadow's edge. (A plain threshold on the
-        slope mistook the dark corners of a vignetted frame for edges and masked most of a harsh
-        frame.) The slopes are local linear regressions in a Gaussian window, computed by
-        normalised convolution, so they stay unbiased at the frame's border.
+        biases the block's phase, so a narrow band along it is dropped (the NaN propagates
+        through the derivatives). Found on the log frame at low resolution: its local slope over
+        half a tile (a Gaussian-window linear regression by normalised convolution, which removes
+        the grid and stays unbiased at the frame's border) must be steep (_SHADING_EDGE_PER_TILE)
+        and bent (_SHADING_CURVATURE_PER_TILE2: a lighting gradient or vignetting is steep in the
+        dark corners but hardly bent — the former plain slope threshold masked most of a harsh
+        frame there); the edge's centre line is the ridge of the slope across it, and the band
+        is _SHADING_EDGE_HALF_WIDTH_TILES either side of that ridge — a band as wide as the
+        smoothing (1.5 tiles) left a frame that sees 4 tiles across too few whole blocks.
         """
-        f = 4  # at 1/4 of the working resolution: a tile is still ≥ 10 pixels there
+        f = max(1, min(8, self._period // 6))  # 1/8 of the working resolution: a tile is still ≥ 6 px
         h, w = work.shape[0] // f, work.shape[1] // f
-        low = cv2.resize(work, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+        low = cv2.resize(work, (w, h), interpolation=cv2.INTER_AREA)
         p_low = self._period / f
-        ll = np.log(low + _LOG_OFFSET)
-        s_fine = self._local_slope(ll, p_low / 2.0)
-        # The wide window at a further 1/4 resolution (it only sees changes over tiles).
-        h2, w2 = max(h // 4, 2), max(w // 4, 2)
-        ll2 = cv2.resize(ll, (w2, h2), interpolation=cv2.INTER_AREA)
-        s_wide = self._local_slope(ll2, 1.5 * p_low * w2 / w) * (w2 / w)
-        s_wide = cv2.resize(s_wide, (w, h), interpolation=cv2.INTER_LINEAR)
-        dev = np.hypot(s_fine[..., 0] - s_wide[..., 0], s_fine[..., 1] - s_wide[..., 1]) * p_low  # /tile
+        ll = cv2.log(low.astype(np.float32) + np.float32(_LOG_OFFSET))
+        sx, sy = self._local_slope(ll, p_low / 2.0)
+        grad = cv2.magnitude(sx, sy) * np.float32(p_low)  # per tile
         jf = cv2.log(work.astype(np.float32) + np.float32(_LOG_OFFSET))
-        edge = (dev > _SHADING_EDGE_PER_TILE).astype(np.uint8)
+        if not (grad > _SHADING_EDGE_PER_TILE).any():
+            return jf  # evenly lit (most frames): nothing to mask
+        # Curvature (the Hessian's norm, per tile²): ~0 for a gradient, small for vignetting,
+        # large within half a tile on either side of a step; dilated over that half tile so that
+        # it covers the step's centre (where the curvature crosses zero but the slope peaks).
+        hxx = cv2.Scharr(sx, cv2.CV_32F, 1, 0, scale=1.0 / 32)
+        hxy = cv2.Scharr(sx, cv2.CV_32F, 0, 1, scale=1.0 / 32)
+        hyy = cv2.Scharr(sy, cv2.CV_32F, 0, 1, scale=1.0 / 32)
+        curv = cv2.sqrt(hxx * hxx + 2 * hxy * hxy + hyy * hyy) * np.float32(p_low * p_low)
+        k = 2 * int(math.ceil(p_low / 2.0)) + 1
+        bent = cv2.dilate((curv > _SHADING_CURVATURE_PER_TILE2).astype(np.uint8), np.ones((k, k), np.uint8))
+        cand = (grad > _SHADING_EDGE_PER_TILE) & (bent > 0)
+        if not cand.any():
+            return jf
+        # The step's centre: the ridge of the slope magnitude across the edge (non-maximum
+        # suppression along the slope direction, as Canny); the step itself (penumbra, blur and
+        # the derivative kernels) lies within a quarter tile of it.
+        hh, ww = grad.shape
+        yy, xx = np.mgrid[0:hh, 0:ww].astype(np.float32)
+        nrm = np.float32(p_low) / np.maximum(grad, np.float32(1e-6))
+        nx, ny = sx * nrm, sy * nrm  # unit normal
+        ahead = cv2.remap(grad, xx + nx, yy + ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        behind = cv2.remap(grad, xx - nx, yy - ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ridge = cand & (grad >= ahead) & (grad >= behind)
+        r = 2 * int(math.ceil(_SHADING_EDGE_HALF_WIDTH_TILES * p_low)) + 1
+        edge = cv2.dilate(ridge.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r)))
         if edge.any():
-            edge = cv2.dilate(edge, np.ones((3, 3), np.uint8))
             big = cv2.resize(edge, (jf.shape[1], jf.shape[0]), interpolation=cv2.INTER_NEAREST)
             jf[big.astype(bool)] = np.nan
         return jf
 
-    def _local_slope(self, img: np.ndarray, sigma: float) -> np.ndarray:
-        """(H, W, 2) slope (d/dx, d/dy per pixel) of the local linear fit in a Gaussian window.
+    def _local_slope(self, img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """Slope (d/dx, d/dy per pixel) of the local linear fit in a Gaussian window, float32.
 
         Normalised convolution with zero padding: the window's moments of the frame's support
-        depend only on the shape and sigma (cached); the frame enters through three blurs.
+        depend only on the shape and sigma (cached, as the two slope rows of their inverse); the
+        frame enters through three blurs.
         """
         key = (img.shape, round(sigma, 6))
-        inv = self._slope_cache.get(key)
-        hh, ww = img.shape
-        yy, xx = np.mgrid[0:hh, 0:ww].astype(np.float64)
-        xx -= (ww - 1) / 2.0
-        yy -= (hh - 1) / 2.0
+        cached = self._slope_cache.get(key)
 
         def blur(a: np.ndarray) -> np.ndarray:
             return cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
 
-        if inv is None:
+        if cached is None:
+            hh, ww = img.shape
+            yy, xx = np.mgrid[0:hh, 0:ww].astype(np.float64)
+            xx -= (ww - 1) / 2.0
+            yy -= (hh - 1) / 2.0
             one = np.ones_like(xx)
             m = [blur(one), blur(xx), blur(yy), blur(xx * xx), blur(xx * yy), blur(yy * yy)]
             mat = np.stack(
@@ -508,10 +542,16 @@ class TileObserver:
                 ],
                 -2,
             )
-            inv = np.linalg.inv(mat)[..., 1:, :]  # only the slope rows
-            self._slope_cache[key] = inv
-        rhs = np.stack([blur(img), blur(img * xx), blur(img * yy)], -1)
-        return np.einsum("hwij,hwj->hwi", inv, rhs)
+            inv = np.linalg.inv(mat)
+            cached = tuple(
+                np.ascontiguousarray(inv[..., i, j], dtype=np.float32) for i in (1, 2) for j in range(3)
+            )
+            cached += (xx.astype(np.float32), yy.astype(np.float32))
+            self._slope_cache[key] = cached
+        i10, i11, i12, i20, i21, i22, xx32, yy32 = cached
+        img = img.astype(np.float32, copy=False)
+        r0, r1, r2 = blur(img), blur(img * xx32), blur(img * yy32)
+        return i10 * r0 + i11 * r1 + i12 * r2, i20 * r0 + i21 * r1 + i22 * r2
 
     def _fit(
         self,
@@ -533,7 +573,8 @@ class TileObserver:
         p = float(self._period)
         phase1, amp1, _, n1, t1, nn1, nt1, tt1 = (a.ravel() for a in fam1)
         phase2, amp2, _, n2, t2, nn2, nt2, tt2 = (a.ravel() for a in fam2)
-        if min(int((amp1 > 0).sum()), int((amp2 > 0).sum())) < _MIN_BLOCKS:
+        nb1, nb2 = int((amp1 > 0).sum()), int((amp2 > 0).sum())
+        if min(nb1, nb2) < _MIN_BLOCKS or nb1 + nb2 < _MIN_BLOCKS_TOTAL:
             return None  # too little of the grid visible (occlusion, shadow) for the 7-parameter fit
         w = np.concatenate([amp1**2, amp2**2])
         if not np.all(np.isfinite(w)) or w.sum() <= 0:
@@ -619,12 +660,14 @@ class TileObserver:
 def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray, np.ndarray]:
     """Block layout of one line family: band edges along its fold axis and across it.
 
-    A fold band must hold at least one whole period P (up to _BANDS of them); across the fold a
+    A fold band must hold at least one whole period P, with slack (up to _BANDS of them); across the fold a
     band only has to hold a few pixels, so when few periods fit along the fold the tangent axis is
     cut finer, keeping about _BANDS² blocks per family: the fit needs blocks spread along the
     tangent (heading) and along the normal (scale), and its robust scale needs enough of them.
     """
-    n_fold = max(1, min(_BANDS, fold_extent // p))
+    # An eighth of a period of slack: at a small heading the rotated frame's top and bottom rows
+    # are partly outside the image (NaN), and a band of exactly P rows then misses a phase bin.
+    n_fold = max(1, min(_BANDS, fold_extent // (p + p // 8)))
     n_tan = max(_BANDS, -(-(_BANDS * _BANDS) // n_fold))
     n_tan = max(1, min(n_tan, tan_extent // max(8, p // 4)))
     return (
