@@ -1129,7 +1129,7 @@ def run_crashes(quick: bool) -> ScenarioResult:
     )
     return ScenarioResult(
         "process_crashes", ok, sc.enclosure_rate, _round(sc.max_time_lost_s),
-        _round(max((r for r in recs if r is not None), default=None)), 0, dict(watcher.peak_mb) if watcher else None,
+        _round(None if None in recs or not recs else max(recs)), 0, dict(watcher.peak_mb) if watcher else None,
         False, note + "; " + CRASH_ASSUMPTION,
     )  # fmt: skip
 
