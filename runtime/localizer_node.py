@@ -31,7 +31,8 @@ from tileloc.vision import TileObserver
 
 _INF = math.inf
 GYRO_FRESH_NS = 100_000_000
-IMAGE_HOLD_S = 0.1  # longest a frame waits for the odometry up to its stamp (node time)  # a compass turn rate this close to an odometry stamp checks it for slip
+IMAGE_HOLD_S = 0.1  # a held frame waits this long for odometry to arrive at all (node time)
+IMAGE_HOLD_MAX_S = 0.5  # and never longer than this, odometry or not  # a compass turn rate this close to an odometry stamp checks it for slip
 
 
 def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
@@ -89,11 +90,14 @@ class LocalizerNode(Node):
         # input of a running node); that much is predicted, the rest of the step is a re-basing.
         rates_hz = (config.camera.fps, config.compass.rate_hz, config.odometry.rate_hz)
         self._step_gap_ns = int(2e9 / min(rates_hz))
-        # A frame further ahead of the newest odometry than three odometry periods waits for it.
-        self._hold_gap_ns = int(3e9 / config.odometry.rate_hz)
+        # A frame further ahead of the newest odometry than half the core's longest bracketed span
+        # waits for it (beyond that span the prediction falls back to the a-priori bounds); normal
+        # camera/odometry skew (tens of ms) is far below it, a stall's backlog (seconds) is not.
+        self._hold_gap_ns = int(0.5 * self.params.max_prediction_gap_s * 1e9)
         self._held: tuple[m.Image, int] | None = None  # (frame, node time it was held at)
         self._last_odometry_ns: int | None = None
         self._odometry_absent = False  # a held frame was released without odometry: hold no more
+        self._odometry_rx_ns = 0  # node time the last odometry sample arrived
 
     # -- start and persistence -------------------------------------------------------------------
     def _initial(self) -> Localizer:
@@ -198,6 +202,7 @@ class LocalizerNode(Node):
         self._account("odometry", status)
         self._last_odometry_ns = max(msg.stamp_ns, self._last_odometry_ns or 0)
         self._odometry_absent = False
+        self._odometry_rx_ns = self.ctx.now_ns()
         if self._held is not None and self._held[0].stamp_ns - self._last_odometry_ns <= self._hold_gap_ns:
             msg_held, self._held = self._held[0], None
             self._take_image(msg_held)
@@ -209,13 +214,14 @@ class LocalizerNode(Node):
         loss) the newest frame can arrive before the odometry backlog of the same seconds. Taken at
         once, it would be predicted over the whole gap with the a-priori bounds and the backlog then
         refused as old. So a frame more than `_hold_gap_ns` ahead of the newest odometry waits for
-        it, at most `IMAGE_HOLD_S` of node time (then the odometry is taken to be absent, a dropout,
-        and frames are taken at once until odometry comes again); a newer frame replaces a held one.
+        it: until `IMAGE_HOLD_S` of node time pass with no odometry arriving (then it is taken to be
+        absent, a dropout, and frames are taken at once until odometry comes again), and never more
+        than `IMAGE_HOLD_MAX_S`; a newer frame replaces a held one.
         """
         self._clock_step(msg.stamp_ns)
         held, self._held = self._held, None
         if held is not None:
-            if self.ctx.now_ns() - held[1] < IMAGE_HOLD_S * 1e9:
+            if not self._hold_expired(held[1]):
                 # A burst (after a stall): the newer frame replaces the held one and waits in its place.
                 self.ctx.count("image_superseded")
                 self._held = (msg, held[1])
@@ -229,6 +235,14 @@ class LocalizerNode(Node):
             self._held = (msg, self.ctx.now_ns())
             return
         self._take_image(msg)
+
+    def _hold_expired(self, held_at_ns: int) -> bool:
+        """Held for IMAGE_HOLD_S with no odometry arriving meanwhile (while a backlog is being worked
+        through, odometry keeps arriving and the frame keeps waiting for it)."""
+        now, hold_ns = self.ctx.now_ns(), IMAGE_HOLD_S * 1e9
+        if now - held_at_ns >= IMAGE_HOLD_MAX_S * 1e9:
+            return True  # odometry flows but never reaches the frame: do not starve the camera
+        return now - held_at_ns >= hold_ns and now - self._odometry_rx_ns >= hold_ns
 
     def _take_image(self, msg: m.Image) -> None:
         if msg.stamp_ns <= self._last_image_ns:
@@ -269,7 +283,7 @@ class LocalizerNode(Node):
 
     def tick(self) -> None:
         """Without frames, publish the predicted set at predict_period_s so consumers see it grow."""
-        if self._held is not None and self.ctx.now_ns() - self._held[1] >= IMAGE_HOLD_S * 1e9:
+        if self._held is not None and self._hold_expired(self._held[1]):
             msg_held, self._held = self._held[0], None
             self._odometry_absent = True
             self._take_image(msg_held)
