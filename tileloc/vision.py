@@ -263,11 +263,18 @@ _LOG_OFFSET = 8.0
 # Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
 _BOUND_K = 8.0
 _BOUND_FLOOR_PX = 0.2
-_BOUND_FLOOR_DEG = 0.03
+# Heading: the fit's heading error is the most heavy-tailed (up to 13 standard errors in the
+# harsh scenario); a wider heading bound costs the localizer nearly nothing (the compass bound is
+# ~50× wider), so it gets a larger K and floor.
+_BOUND_K_HEADING = 12.0
+_BOUND_FLOOR_DEG = 0.05
+# A frame with a shadow edge dropped: the blocks next to the band keep some of its bias,
+# coherent over neighbouring blocks, which the residuals under-report: K × this factor.
+_BOUND_SHADED_FACTOR = 1.25
 # Frames whose bound would exceed these are unreadable (None): a bound that wide says the fit
 # does not describe the image (no grid, heavy occlusion), not that the grid is there but vague.
 _MAX_BOUND_TILES = 0.05
-_MAX_BOUND_DEG = 1.0
+_MAX_BOUND_DEG = 2.0  # with the heading K of 12 (×1.25 shadowed): what 1° was at K = 8
 # A heading correction beyond this triggers a second fold at the corrected orientation (the fold
 # smears lines by correction × block length); beyond it again, the frame is unreadable.
 _MAX_HEADING_STEP_RAD = math.radians(0.6)
@@ -367,6 +374,7 @@ class TileObserver:
         if spread < 2.0 or mean < 8.0 or mean > 247.0:
             return None  # blank, black or saturated
         jf = self._mask_shading_edges(work)
+        shaded = float(np.count_nonzero(np.isnan(jf))) / jf.size  # only shadow edges are NaN here
         # 1. Orientation mod π/2: Σ (gu + i·gv)⁴/|g|² has argument 4·θ for both line families
         #    (weight |g|²: |g|⁴ lets a few aliased strong edges dominate). Scharr derivatives: far
         #    more isotropic than Sobel once angles are multiplied by 4. Needs to be within ~1°
@@ -389,19 +397,22 @@ class TileObserver:
             return None
         coherence = math.hypot(re4, im4) / e4
         theta0 = 0.25 * math.atan2(im4, re4)
-        obs = self._fold_and_fit(jf, theta0, coherence, spread)
+        obs = self._fold_and_fit(jf, theta0, coherence, spread, shaded)
         if obs is None or abs(obs[1]) <= _MAX_HEADING_STEP_RAD:
             return None if obs is None else obs[0]
         # The first orientation was off by more than the fold tolerates well: fold again there.
-        obs = self._fold_and_fit(jf, theta0 + obs[1], coherence, spread)
+        obs = self._fold_and_fit(jf, theta0 + obs[1], coherence, spread, shaded)
         if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
             return None
         return obs[0]
 
     def _fold_and_fit(
-        self, jf: np.ndarray, theta0: float, coherence: float, spread: float
+        self, jf: np.ndarray, theta0: float, coherence: float, spread: float, shaded: float
     ) -> tuple[Observation, float] | None:
-        """Steps 2–4 at orientation theta0: the observation and the heading correction it made."""
+        """Steps 2–4 at orientation theta0: the observation and the heading correction it made.
+
+        `shaded`: the fraction of the frame dropped along shadow edges (it widens the bound).
+        """
         # 2. Resample into the grid-aligned frame R: row q1, column q2, one tile = P pixels, with
         #    w1 = Y1 + q1/P and w2 = Y2 + q2/P (q relative to the principal point).
         p = self._period
@@ -451,7 +462,7 @@ class TileObserver:
         mom2 = mom1 if same else _block_moments(valid, tan_r, fold_c, rc, cc)
         fam1 += _moment_views(mom1, False)
         fam2 += _moment_views(mom2, True)
-        return self._fit(fam1, fam2, theta0, coherence, spread)
+        return self._fit(fam1, fam2, theta0, coherence, spread, shaded)
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
         """The log image of the working frame, NaN along a sharp change of illumination.
@@ -560,6 +571,7 @@ class TileObserver:
         theta0: float,
         coherence: float,
         spread: float,
+        shaded: float,
     ) -> tuple[Observation, float] | None:
         """Weighted robust LS of the 2×16 local phases (tile units; q_n, q_t block moments in tiles):
 
@@ -624,6 +636,7 @@ class TileObserver:
         y3 = theta0 + delta
         quality = {
             "coherence": coherence,
+            "shaded_fraction": shaded,
             "contrast": spread,
             "amplitude": float(np.sqrt(w.mean())),
             "residual_tiles": float(np.sqrt(sigma2)),
@@ -645,12 +658,19 @@ class TileObserver:
         frames of the robustness set (render.sample_case, seeds 10 and 11): no violations at
         K = 8 with floors of 0.2 px and 0.03°, 2 at K = 6 (0.04 %). What the fit cannot see
         (strong vignetting, tilt beyond the perspective model) is what the floor and K cover.
+        Recalibrated with the sim's cameras (sim/scenarios seed, default at 120 and 160 px per
+        tile, harsh; and harsh with the shadow from any side, 2 to 20 px penumbra): the heading
+        error reached 0.96 of a K = 8, 0.03° bound and the position error of a shadowed frame
+        0.9 of K = 8 (a shadow from above or below), hence the heading K and floor and the
+        factor for shadowed frames (worst ratios then ~0.6 and ~0.75).
         """
-        k = _BOUND_K * self.bound_scale
+        shade = _BOUND_SHADED_FACTOR if quality.get("shaded_fraction", 0.0) > 0.0 else 1.0
+        k = _BOUND_K * self.bound_scale * shade
         floor_pos = _BOUND_FLOOR_PX / self.camera.px_per_tile * self.bound_scale
         b1 = k * float(se[0]) + floor_pos
         b2 = k * float(se[2]) + floor_pos
-        b3 = k * float(se[4]) + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
+        k3 = _BOUND_K_HEADING * self.bound_scale * shade
+        b3 = k3 * float(se[4]) + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
         quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
