@@ -81,8 +81,10 @@ class CompassConfig(Section):
     # Guaranteed half-width of |measured − true heading| the localizer assumes.
     bound_rad: Pos = 0.02
     # Age of a heading when it is stamped (device sampling to driver receive): the localizer widens
-    # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading.
-    latency_s: NonNeg = 0.01
+    # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading. 30 ms: the
+    # CAN driver stamps SBG frames at its 200 Hz tick, behind the device's own cycle and, on a loaded
+    # machine, the scheduler (tileloc faults saw > 10 ms in real time at 1.3 rad/s turns).
+    latency_s: NonNeg = 0.03
 
 
 class OdometryConfig(Section):
