@@ -88,12 +88,13 @@ class CanNode(Node):
         "cmd/estop": Input("on_estop", latest=False, depth=8),
     }
     outputs = ("sensors/compass", "sensors/odometry")
-    tick_hz = 200.0
+    tick_hz = 200.0  # replaced by can.poll_hz
 
     def __init__(self, config: Config, ctx: Context) -> None:
         super().__init__(config, ctx)
         self.profile: CanProfile = load_profile(config)
         c = config.can
+        self.tick_hz = c.poll_hz
         r = self.profile.roboteq
         self._radius_m = config.robot.wheel_radius_m
         self._track_m = config.robot.track_width_eff_m

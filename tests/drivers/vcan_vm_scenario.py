@@ -32,7 +32,7 @@ RID = "vmtest"
 # logic; the deadman bound is unchanged) so the guest keeps up.
 OVERRIDES = [
     f"robot.id={RID}", "can.interface=socketcan", "can.channel=vcan0",
-    "can.rate_hz=50", "odometry.rate_hz=25", "compass.rate_hz=25",
+    "can.rate_hz=50", "can.poll_hz=100", "odometry.rate_hz=25", "compass.rate_hz=25",
 ]  # fmt: skip
 PY = sys.executable
 T0 = time.time()
@@ -143,10 +143,10 @@ def main() -> int:
 
         # 1. Drive: commands on the bus, speeds and compass back.
         t = time.time()
-        last = pump(6.0, (0.3, 0.3))
+        last = pump(12.0, (0.3, 0.3))
         cmds = [c for c in sniffer.motor_commands(t) if c[3] != 0]
         result["drive_commands"] = sorted({(n, s, v) for _, n, s, v in cmds})
-        odo = since("sensors/odometry", t + 3.0)
+        odo = since("sensors/odometry", t + 4.0)
         result["odometry_n"] = len(odo)
         result["odometry_last"] = [odo[-1].v_left_m_s, odo[-1].v_right_m_s] if odo else None
         result["compass_n"] = len(since("sensors/compass", t))
@@ -165,13 +165,13 @@ def main() -> int:
         # 3. A silent controller, then error frames and corrupted payloads, from the emulator.
         fault("silent=back")
         t = time.time()
-        pump(4.0, (0.2, 0.2))
+        pump(8.0, (0.2, 0.2))
         result["silent_health"] = [(h.status, h.detail.get("back_silent")) for h in health_since(t)]
         fault("silent=")
         fault("error_frame_hz=20")
         fault("corrupt_fraction=0.2")
         t = time.time()
-        pump(4.0, (0.2, 0.2))
+        pump(8.0, (0.2, 0.2))
         hs = health_since(t)
         result["error_health"] = [h.status for h in hs]
         result["error_frames"] = hs[-1].detail.get("error_frames", 0) if hs else 0
@@ -184,13 +184,13 @@ def main() -> int:
         # 4. The interface goes down under the driver, then comes back.
         subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
         t = time.time()
-        pump(2.0, (0.2, 0.2))
+        pump(6.0, (0.2, 0.2))
         result["link_down_health"] = [h.status for h in health_since(t)]
         subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
         t = time.time()
-        pump(12.0, (0.2, 0.2))
+        pump(20.0, (0.2, 0.2))
         result["after_up_health"] = [h.status for h in health_since(t)]
-        result["after_up_odometry_n"] = len(since("sensors/odometry", t + 6.0))
+        result["after_up_odometry_n"] = len(since("sensors/odometry", t + 10.0))
         result["can_alive"] = procs["can"].poll() is None
 
         # 5. Estop over Zenoh, then shutdown: zeros on stop().
