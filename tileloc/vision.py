@@ -289,11 +289,14 @@ _MIN_BLOCKS_TOTAL = 12
 class TileObserver:
     """Estimates the tile parameters y of a view (see the module docstring).
 
-    method="primary": orientation mod π/2 from the 4th-power gradient structure tensor, then the frame
-    is resampled into a grid-aligned frame where one tile is an integer number of pixels; directional
-    gradient energy is folded modulo the period in 4×4 blocks, each block's fundamental phase gives
-    the local grid phase, and one robust weighted least-squares fit of all 32 local phases gives y1, y2 at
-    the principal point, the heading correction, and from its residuals the bound.
+    method="primary": the frame in log (illumination-invariant energy) with a narrow band along any
+    shadow edge dropped; orientation mod π/2 from the 4th-power gradient structure tensor, then the
+    frame is resampled into a grid-aligned frame where one tile is an integer number of pixels;
+    directional gradient energy is folded modulo the period in blocks (4×4 when four periods fit
+    each way, else per family: few but whole periods along its fold × finer across, ~16 blocks
+    each), each block's fundamental phase gives the local grid phase, and one robust weighted
+    least-squares fit of all local phases gives y1, y2 at the principal point, the heading
+    correction, and from its residuals the bound.
     method="hough": the original pipeline (Laplacian, Canny, morphology, HoughLinesP, 4α orientation,
     bags of lines) with its defects fixed: circular mean of signed offsets (so the two Canny edges of
     a grout line average to its centre).
@@ -573,7 +576,7 @@ class TileObserver:
         spread: float,
         shaded: float,
     ) -> tuple[Observation, float] | None:
-        """Weighted robust LS of the 2×16 local phases (tile units; q_n, q_t block moments in tiles):
+        """Weighted robust LS of the local phases of both families (tile units; q_n, q_t moments in tiles):
 
             family 1: Y1_b = Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2]
             family 2: Y2_b = Y2 + α2·E[q2] + δ·E[q1] − g1·E[q1·q2] − g2·E[q2²]
