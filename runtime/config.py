@@ -144,6 +144,9 @@ class ControllerConfig(Section):
     # hull is wider than this in x or y: slower motion gives it more frames per tile to contract.
     wide_estimate_m: Pos = 0.05
     wide_speed_min: Prob = 0.3
+    # Stop ("ambiguous") when the hull spans more than this many tiles in x or y: the tile the
+    # robot is on is then uncertain, and on identical tiles driving on could be a tile off.
+    stop_width_tiles: Pos = 1.0
     # Dead-reckon the estimate from its stamp to now with the commanded wheel speeds (removes
     # the speed × latency lead a camera-time estimate would otherwise cause).
     predict_estimate: bool = True

@@ -103,6 +103,8 @@ class ControllerNode(Node):
             return "stale"
         if est.status == "lost":
             return "lost"
+        if estimate_width_m(est) > self.cfg.stop_width_tiles * self.config.tiles.size_m:
+            return "ambiguous"
         return None
 
     def speed_scale(self, est: Estimate) -> float:

@@ -214,7 +214,7 @@ def test_estop_stops_at_once_and_resume_continues_the_path_where_it_was() -> Non
 
 def test_slows_down_when_the_set_is_wide() -> None:
     narrow, wide = Harness(), Harness()
-    wide.half_width_m = 0.1  # hull 0.2 m wide, four times the 0.05 m threshold
+    wide.half_width_m = 0.075  # hull 0.15 m wide, 3× the 0.05 m threshold (under a 0.166 m tile)
     for h in (narrow, wide):
         h.ls.run_for(2.0)
 
@@ -224,7 +224,7 @@ def test_slows_down_when_the_set_is_wide() -> None:
 
     v_narrow, v_wide = speed(narrow), speed(wide)
     assert v_narrow == pytest.approx(narrow.config.controller.max_speed_m_s)
-    assert v_wide == pytest.approx(v_narrow * 0.3, rel=0.05)  # floor: wide_speed_min
+    assert v_wide == pytest.approx(v_narrow * 0.05 / 0.15, rel=0.05)
 
 
 def test_never_subscribes_to_or_reads_sim_truth() -> None:
@@ -333,3 +333,19 @@ def test_estimate_latency_is_carried_forward(predict: bool) -> None:
         assert max_mm < 5.0
     else:
         assert max_mm > 7.0  # the lag the prediction removes (shows the other case can fail)
+
+
+def test_stops_when_the_set_spans_more_than_a_tile_and_drives_again_once_it_shrinks() -> None:
+    h = Harness()
+    h.ls.run_for(2.0)
+    assert moving(h.rec.last_wheels_before(2.0))
+    h.status = "ambiguous"
+    h.half_width_m = 0.6 * h.ls.config.tiles.size_m  # hull 1.2 tiles: which tile is uncertain
+    h.ls.run_for(1.0)
+    spanning = h.rec.wheels_between(2.1, 3.0)
+    assert spanning and not any(moving(m) for m in spanning)
+    assert h.host.status == "ambiguous"
+    h.half_width_m = 0.005
+    h.status = "tracking"
+    h.ls.run_for(1.0)
+    assert moving(h.rec.last_wheels_before(4.0))
