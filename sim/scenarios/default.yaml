@@ -8,8 +8,8 @@ camera:
   width: 640
   height: 480
   fps: 30.0
-  # 120 px per tile (0.89 m of floor across 640 px), the packaged camera default. The vision
-  # (tileloc/vision.py at this writing) reads no frame at >= 140 px per tile near axis-aligned headings.
+  # 120 px per tile (0.89 m of floor across 640 px), the packaged camera default. The vision also
+  # reads cameras that see fewer tiles (160 px per tile, the seed scenario's 256x384 at 103).
   px_per_tile: 120.0
   noise_std: 3.0
   blur_px: 0.7
