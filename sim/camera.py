@@ -13,31 +13,10 @@ import numpy as np
 
 from tileloc.render import Effects, FloorModel, FloorRenderer, renderer_for
 from tileloc.runtime.config import Config
-from tileloc.vision import CameraModel
+from tileloc.runtime.models import camera_model  # the same camera the localizer assumes
 
 # Marble vein amplitude (grey levels) of tiles.texture; "speckle" is fine dirt instead.
 _MARBLE = {"plain": 0.0, "marble": 12.0, "speckle": 0.0}
-
-
-def camera_model(config: Config) -> CameraModel:
-    """The true camera of the sim: size, scale, intrinsics/distortion and mount from camera.*."""
-    c, size_m = config.camera, config.tiles.size_m
-    kwargs: dict[str, object] = {}
-    if c.intrinsics:
-        if len(c.intrinsics) != 4:
-            raise ValueError(f"camera.intrinsics: expected [fx, fy, cx, cy], got {c.intrinsics}")
-        fx, fy, cx, cy = c.intrinsics
-        kwargs.update(fx=fx, fy=fy, cx=cx, cy=cy)
-    if c.distortion:
-        kwargs["dist"] = tuple(c.distortion)
-    return CameraModel(
-        width=c.width,
-        height=c.height,
-        px_per_tile=c.px_per_tile,
-        mount_offset_tiles=(c.mount_offset_m[0] / size_m, c.mount_offset_m[1] / size_m),
-        mount_yaw_rad=c.mount_yaw_rad,
-        **kwargs,  # type: ignore[arg-type]
-    )
 
 
 def floor_model(config: Config) -> FloorModel:

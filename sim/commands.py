@@ -69,9 +69,7 @@ def _run_sim(args: argparse.Namespace) -> int:
     }
     if args.fast:
         log = ev.Log()
-        result = run_fast(
-            config, args.record, progress=progress, tap=_log_tap(log), names=names, **rec_kwargs
-        )
+        result = run_fast(config, args.record, progress=progress, tap=log.tap, names=names, **rec_kwargs)
         figures: dict[str, Any] = ev.metrics(log)
         figures["real_time_factor"] = round(result.real_time_factor, 2)
         figures["nodes"] = ",".join(result.nodes)
@@ -96,23 +94,6 @@ def _run_sim(args: argparse.Namespace) -> int:
     figures["seed"] = config.sim.seed
     print(json.dumps(figures) if args.json else ev.format_table(figures))
     return 0
-
-
-def _log_tap(log: Any) -> Any:
-    def tap(path: str, msg: Any, _payload: bytes, _encoding: str, t_ns: int) -> None:
-        if path == "sim/truth":
-            log.truth.append(msg)
-        elif path == "state/estimate":
-            log.estimates.append(msg)
-            log.estimate_log_ns.append(t_ns)
-        elif path == "sensors/compass":
-            log.compass.append(msg)
-        elif path == "sensors/odometry":
-            log.odometry.append(msg)
-        elif path == "state/setpoint":
-            log.setpoints.append(msg)
-
-    return tap
 
 
 SIM = Command(

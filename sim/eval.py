@@ -65,25 +65,33 @@ class Log:
     odometry: list[Odometry] = field(default_factory=list)
     setpoints: list[Setpoint] = field(default_factory=list)
 
+    KEYS = ("sim/truth", "state/estimate", "sensors/compass", "sensors/odometry", "state/setpoint")
+
+    def add(self, path: str, msg: Any, log_time_ns: int) -> None:
+        """File a decoded message of one of `KEYS` (others are ignored)."""
+        if path == "sim/truth":
+            self.truth.append(msg)
+        elif path == "state/estimate":
+            self.estimates.append(msg)
+            self.estimate_log_ns.append(log_time_ns)
+        elif path == "sensors/compass":
+            self.compass.append(msg)
+        elif path == "sensors/odometry":
+            self.odometry.append(msg)
+        elif path == "state/setpoint":
+            self.setpoints.append(msg)
+
+    def tap(self, path: str, msg: Any, _payload: bytes, _encoding: str, t_ns: int) -> None:
+        """As a Lockstep tap: file what a run publishes."""
+        self.add(path, msg, t_ns)
+
 
 def load_log(path: str | Path) -> Log:
     log = Log()
     for rec in read_mcap(path, images=False):
         p = key_path(rec.key)
-        if p not in ("sim/truth", "state/estimate", "sensors/compass", "sensors/odometry", "state/setpoint"):
-            continue
-        msg = decode(rec.payload, message_type(p))
-        if p == "sim/truth":
-            log.truth.append(msg)
-        elif p == "state/estimate":
-            log.estimates.append(msg)
-            log.estimate_log_ns.append(rec.log_time_ns)
-        elif p == "sensors/compass":
-            log.compass.append(msg)
-        elif p == "sensors/odometry":
-            log.odometry.append(msg)
-        else:
-            log.setpoints.append(msg)
+        if p in Log.KEYS:
+            log.add(p, decode(rec.payload, message_type(p)), rec.log_time_ns)
     return log
 
 

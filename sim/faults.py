@@ -273,30 +273,24 @@ class Rig:
         return self.hosts["sim"].node.emulator
 
     def tap(self, path: str, msg: Any, _payload: bytes, _encoding: str, t_ns: int) -> None:
-        log = self.log
         if isinstance(msg, bytes | bytearray):
             return  # garbage injected on a key: not a message to score
-        if path == "sim/truth":
-            log.truth.append(msg)
-        elif path == "state/estimate":
-            if self.stamp_offset_ns and msg.stamp_ns < t_ns - self.stamp_offset_ns // 2:
-                # Published in the stepped-back time base: score it against the truth of its real time.
-                off = self.stamp_offset_ns
-                msg = msgspec.structs.replace(
-                    msg,
-                    stamp_ns=msg.stamp_ns + off,
-                    image_stamp_ns=msg.image_stamp_ns and msg.image_stamp_ns + off,
-                )
-            log.estimates.append(msg)
-            log.estimate_log_ns.append(t_ns)
-        elif path == "sensors/compass":
-            log.compass.append(msg)
-        elif path == "sensors/odometry":
-            log.odometry.append(msg)
-        elif path == "state/setpoint":
-            log.setpoints.append(msg)
-        elif path.startswith("health/"):
+        if path.startswith("health/"):
             self.health.setdefault(path[7:], []).append(msg)
+            return
+        if (
+            path == "state/estimate"
+            and self.stamp_offset_ns
+            and msg.stamp_ns < t_ns - self.stamp_offset_ns // 2
+        ):
+            # Published in the stepped-back time base: score it against the truth of its real time.
+            off = self.stamp_offset_ns
+            msg = msgspec.structs.replace(
+                msg,
+                stamp_ns=msg.stamp_ns + off,
+                image_stamp_ns=msg.image_stamp_ns and msg.image_stamp_ns + off,
+            )
+        self.log.add(path, msg, t_ns)
 
 
 @dataclass

@@ -30,16 +30,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tileloc.geometry import canonicalize, wrap_half, wrap_pi
+from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
 
 HALF_PI = math.pi / 2.0
 QUARTER_PI = math.pi / 4.0
-
-
-def _rot_quarter(j: int, p: float, q: float) -> tuple[float, float]:
-    """Rot(j·π/2)·(p, q), exact."""
-    j %= 4
-    return ((p, q), (-q, p), (-p, -q), (q, -p))[j]
 
 
 @dataclass(frozen=True)
@@ -211,7 +205,7 @@ def component_errors(y_est: Vec3, y_true: Vec3) -> Vec3:
         e3 = wrap_pi(y_est[2] - y_true[2] - j * HALF_PI)
         if abs(e3) > QUARTER_PI + 1e-12:
             continue
-        p, q = _rot_quarter(j, y_true[0], y_true[1])
+        p, q = rot_quarter(j, y_true[0], y_true[1])
         cand = (wrap_half(y_est[0] - p), wrap_half(y_est[1] - q), e3)
         if best is None or abs(cand[2]) < abs(best[2]):
             best = cand

@@ -9,7 +9,6 @@ from tileloc.runtime.keys import message_type
 from tileloc.runtime.messages import decode
 from tileloc.runtime.recording import read_mcap
 from tileloc.sim import eval as ev
-from tileloc.sim.commands import _log_tap
 from tileloc.sim.run import node_set, run_fast
 from tileloc.sim.scenario import sim_config
 
@@ -20,7 +19,7 @@ def _run(
     config = sim_config("default", duration_s=duration_s, seed=seed)
     digest = hashlib.sha256()
     log = ev.Log()
-    log_tap = _log_tap(log)
+    log_tap = log.tap
 
     def tap(path: str, msg: object, payload: bytes, encoding: str, t_ns: int) -> None:
         if not path.startswith("health/"):  # health carries wall-clock-free counters too, but skip it
