@@ -54,17 +54,13 @@ def predict_box(box: Box6, s_lo: float, s_hi: float, w_lo: float, w_hi: float, s
     grows like |u1|·|u2|·dt²); long spans are split by the caller to keep it small.
     """
     a_lo, a_hi, b_lo, b_hi, h_lo, h_hi = box
-    t_lo = _nextafter(h_lo + (w_lo if w_lo < 0.0 else 0.0), -_INF)
-    t_hi = _nextafter(h_hi + (w_hi if w_hi > 0.0 else 0.0), _INF)
-    c_lo, c_hi = cos_iv(t_lo, t_hi)
-    n_lo, n_hi = sin_iv(t_lo, t_hi)
-    d1_lo, d1_hi = mul(s_lo, s_hi, c_lo, c_hi)
-    d2_lo, d2_hi = mul(s_lo, s_hi, n_lo, n_hi)
-    if slip > 0.0:
-        d1_lo = _nextafter(d1_lo - slip, -_INF)
-        d1_hi = _nextafter(d1_hi + slip, _INF)
-        d2_lo = _nextafter(d2_lo - slip, -_INF)
-        d2_hi = _nextafter(d2_hi + slip, _INF)
+    d1_lo, d1_hi, d2_lo, d2_hi = _displacement(
+        _nextafter(h_lo + (w_lo if w_lo < 0.0 else 0.0), -_INF),
+        _nextafter(h_hi + (w_hi if w_hi > 0.0 else 0.0), _INF),
+        s_lo,
+        s_hi,
+        slip,
+    )
     x3_lo, x3_hi = normalize_heading(_nextafter(h_lo + w_lo, -_INF), _nextafter(h_hi + w_hi, _INF))
     return (
         _nextafter(a_lo + d1_lo, -_INF),
@@ -85,8 +81,19 @@ def backward_displacement(
     from the current heading), so the displacement lies in [s]·(cos, sin) of that (see predict_box).
     """
     h_lo, h_hi = box[4], box[5]
-    t_lo = _nextafter(h_lo - (w_hi if w_hi > 0.0 else 0.0), -_INF)
-    t_hi = _nextafter(h_hi - (w_lo if w_lo < 0.0 else 0.0), _INF)
+    return _displacement(
+        _nextafter(h_lo - (w_hi if w_hi > 0.0 else 0.0), -_INF),
+        _nextafter(h_hi - (w_lo if w_lo < 0.0 else 0.0), _INF),
+        s_lo,
+        s_hi,
+        slip,
+    )
+
+
+def _displacement(
+    t_lo: float, t_hi: float, s_lo: float, s_hi: float, slip: float
+) -> tuple[float, float, float, float]:
+    """[s]·(cos [t], sin [t]) ± slip: where a path of length [s] with headings in [t] can end."""
     c_lo, c_hi = cos_iv(t_lo, t_hi)
     n_lo, n_hi = sin_iv(t_lo, t_hi)
     d1_lo, d1_hi = mul(s_lo, s_hi, c_lo, c_hi)
