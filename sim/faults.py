@@ -1042,27 +1042,39 @@ CRASH_ASSUMPTION = (
 )
 
 
+def _launch_recorded_sim(
+    rec: Path, duration_s: float, extra_sets: list[str] | None = None
+) -> tuple[subprocess.Popen[str], list[str], str, Path]:
+    """A real-time `tileloc sim` on its own loopback port and robot id, recorded to `rec`."""
+    sets, rid = private_sets()
+    sets += extra_sets or []
+    cmd = [sys.executable, "-m", "tileloc.runtime.cli", "sim", "--duration", str(duration_s), "--record",
+           str(rec), "--record-images-every", "0", "--json", "--quiet", *_set_args(sets)]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), sets, rid, rec
+
+
+def _nodes_up(w: Watcher, timeout_s: float = 120.0) -> bool:
+    """Every node of the sim reports health and the supervisor has told their pids."""
+    return _wait(
+        lambda: {"sim", "can", "localizer", "controller"} <= set(w.health) and bool(w.pids), timeout_s, w
+    )
+
+
 def run_crashes(quick: bool) -> ScenarioResult:
     """SIGKILL each robot node in turn during a real-time `tileloc sim`; the supervisor restarts it."""
     victims = ["localizer"] if quick else ["can", "localizer", "controller"]
     spacing_s = 9.0
     duration_s = 5.0 + spacing_s * len(victims)
-    sets, rid = private_sets()
     tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
-    rec = tmp / "crash.mcap"
-    sets += [f"localizer.state_file={tmp / 'localizer.json'}", "localizer.state_period_s=0.2"]
-    cmd = [sys.executable, "-m", "tileloc.runtime.cli", "sim", "--duration", str(duration_s), "--record",
-           str(rec), "--record-images-every", "0", "--json", "--quiet", *_set_args(sets)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    state = [f"localizer.state_file={tmp / 'localizer.json'}", "localizer.state_period_s=0.2"]
+    proc, sets, rid, rec = _launch_recorded_sim(tmp / "crash.mcap", duration_s, state)
     watcher = None
     kills: list[tuple[str, int]] = []
     why: list[str] = []
     try:
         watcher = Watcher(sets, rid)
         w = watcher
-        if not _wait(
-            lambda: {"sim", "can", "localizer", "controller"} <= set(w.health) and bool(w.pids), 120, w
-        ):
+        if not _nodes_up(w):
             why.append("nodes never came up")
         else:
             t_start = time.monotonic()
@@ -1137,21 +1149,15 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     """
     stall_s = 3.0
     duration_s = 14.0 if quick else 18.0
-    sets, rid = private_sets()
     tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
-    rec = tmp / "link.mcap"
-    cmd = [sys.executable, "-m", "tileloc.runtime.cli", "sim", "--duration", str(duration_s), "--record",
-           str(rec), "--record-images-every", "0", "--json", "--quiet", *_set_args(sets)]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc, sets, rid, rec = _launch_recorded_sim(tmp / "link.mcap", duration_s)
     why: list[str] = []
     watcher = None
     stall_ns: list[int] = []
     try:
         watcher = Watcher(sets, rid)
         w = watcher
-        if not _wait(
-            lambda: {"sim", "can", "localizer", "controller"} <= set(w.health) and bool(w.pids), 120, w
-        ):
+        if not _nodes_up(w):
             why.append("nodes never came up")
         else:
             time.sleep(5.0)
