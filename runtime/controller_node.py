@@ -7,7 +7,9 @@ It stops (zero wheels, path clock paused) while any of these hold, and says whic
 - `estop`: a `cmd/estop` with stop=True arrived and no stop=False since;
 - `no-estimate`: nothing heard from the localizer yet;
 - `stale`: the newest estimate was received, or stamped, more than `stale_estimate_s` ago;
-- `lost`: the localizer says so.
+- `lost`: the localizer says so;
+- `ambiguous`: the estimate's hull spans more than `stop_width_tiles` tiles, so which tile the
+  robot is on is uncertain (on identical tiles the point estimate could be a tile off).
 The path time counts only running time from the node's start, so after a stop the setpoint resumes
 where it was instead of having run away, and the robot ramps up from rest (the rate limiter and the
 D term are reset on every stop).
@@ -15,34 +17,13 @@ D term are reset on every stop).
 
 from __future__ import annotations
 
-from tileloc.control import Controller, ControlParams, Lissajous, Pose, predict
+from tileloc.control import Controller, Pose, predict
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Estimate, Estop, Setpoint, WheelCommand
+from tileloc.runtime.models import controller_params, lissajous_path
 from tileloc.runtime.node import Context, Input, Node
 
 NS = 1_000_000_000
-
-
-def params_from_config(config: Config) -> ControlParams:
-    c, r = config.controller, config.robot
-    return ControlParams(
-        kp=c.kp,
-        kd=c.kd,
-        d_filter_s=c.d_filter_s,
-        k_dist=c.k_dist,
-        max_speed_m_s=c.max_speed_m_s,
-        max_turn_rate_rad_s=c.max_turn_rate_rad_s,
-        max_accel_m_s2=c.max_accel_m_s2,
-        max_wheel_speed_m_s=r.max_wheel_speed_m_s,
-        track_width_eff_m=r.track_width_eff_m,
-    )
-
-
-def path_from_config(config: Config) -> Lissajous:
-    c = config.controller
-    return Lissajous(
-        centre_m=c.centre_m, amplitude_m=c.amplitude_m, omega_rad_s=c.omega_rad_s, phase_rad=c.phase_rad
-    )
 
 
 def estimate_width_m(est: Estimate) -> float:
@@ -64,8 +45,8 @@ class ControllerNode(Node):
         super().__init__(config, ctx)
         self.cfg = config.controller
         self.tick_hz = self.cfg.rate_hz
-        self.path = path_from_config(config)
-        self.control = Controller(params_from_config(config))
+        self.path = lissajous_path(config)
+        self.control = Controller(controller_params(config))
         self.stale_ns = int(round(self.cfg.stale_estimate_s * NS))
         self.estimate: Estimate | None = None
         self.estimate_rx_ns = 0

@@ -1,4 +1,5 @@
-"""Config → pure-core objects: the one place the robot's YAML becomes a CameraModel or LocalizerParams.
+"""Config → pure-core objects: the one place the robot's YAML becomes a CameraModel, LocalizerParams,
+the controller's gains or its Lissajous path.
 
 Drivers, the simulator and the localizer node all build their models here, so the sim camera and
 the localizer's idea of that camera can never drift apart.
@@ -6,6 +7,7 @@ the localizer's idea of that camera can never drift apart.
 
 from __future__ import annotations
 
+from tileloc.control import ControlParams, Lissajous
 from tileloc.localizer import LocalizerParams
 from tileloc.runtime.config import Config, ConfigError
 from tileloc.vision import CameraModel
@@ -56,4 +58,26 @@ def localizer_params(config: Config) -> LocalizerParams:
         slip_m_s=lc.slip_m_s,
         compass_bound_rad=config.compass.bound_rad,
         max_latency_s=lc.max_latency_s,
+    )
+
+
+def controller_params(config: Config) -> ControlParams:
+    c, r = config.controller, config.robot
+    return ControlParams(
+        kp=c.kp,
+        kd=c.kd,
+        d_filter_s=c.d_filter_s,
+        k_dist=c.k_dist,
+        max_speed_m_s=c.max_speed_m_s,
+        max_turn_rate_rad_s=c.max_turn_rate_rad_s,
+        max_accel_m_s2=c.max_accel_m_s2,
+        max_wheel_speed_m_s=r.max_wheel_speed_m_s,
+        track_width_eff_m=r.track_width_eff_m,
+    )
+
+
+def lissajous_path(config: Config) -> Lissajous:
+    c = config.controller
+    return Lissajous(
+        centre_m=c.centre_m, amplitude_m=c.amplitude_m, omega_rad_s=c.omega_rad_s, phase_rad=c.phase_rad
     )
