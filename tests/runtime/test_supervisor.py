@@ -47,6 +47,7 @@ def test_messages_flow_and_a_killed_node_is_restarted_within_2_s(up) -> None:
         timeout_s=10,
         what="the restarted relay",
     )
+    print(f"relay restarted and publishing again {restart_s:.2f} s after SIGKILL")
     assert restart_s < 2.0 + 1.0  # restart ≤ 2 s; +1 s for the supervisor's 1 Hz health report
     health = probe.messages("health/supervisor")[-1]
     assert health.detail["restarts.relay"] == 1
