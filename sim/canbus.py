@@ -10,6 +10,8 @@ every frame to every other socket, like a broadcast medium. Frames are not echoe
 
 Registered as `[project.entry-points."can.interface"] tileloc_local`, so
 `can.Bus(interface="tileloc_local", channel="sim0")` works in any process.
+
+`tileloc_lockstep` (`LockstepCanBus`, below) is the in-process bus of `tileloc sim --fast`.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import socket
 import struct
 import tempfile
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -114,3 +117,91 @@ class LocalCanBus(can.BusABC):
             self._sock.close()
         with contextlib.suppress(OSError):
             self._path.unlink()
+
+
+# -- in-process, single-threaded: the lockstep executor's bus ----------------------------------
+_LOCKSTEP_CHANNELS: dict[Any, list[LockstepCanBus]] = {}
+
+
+class LockstepCanBus(can.BusABC):
+    """python-can interface `tileloc_lockstep`: buses of one process and one thread, no copies.
+
+    Why not python-can's `virtual`: in `tileloc sim --fast` the CAN driver and the emulator
+    exchange ~2000 frames per simulated second, and `virtual` deep-copies every frame and puts it
+    through a locked `queue.Queue` (built for threads), about a tenth of the whole run's time. The
+    lockstep executor is one thread that polls with `recv(timeout=0)`, so a frame here is one new
+    `Message` (the receiver owns it: no aliasing with the sender's object, whose `data` is copied)
+    appended to each other bus's deque. Semantics otherwise follow `virtual`: a broadcast to every
+    other bus on the channel, not echoed to the sender, filters applied, receive timestamps from
+    `time.time()` (log only: the nodes use their clock). A receive never blocks: nothing else could
+    send meanwhile, so waiting would only hang; `recv(timeout)` returns None when nothing is queued.
+    Not thread-safe, by design.
+
+    Registered as `[project.entry-points."can.interface"] tileloc_lockstep`.
+    """
+
+    def __init__(
+        self, channel: Any = "default", can_filters: Any = None, rx_queue_size: int = 0, **kwargs: Any
+    ) -> None:
+        self.channel_id = channel
+        self.channel_info = f"tileloc_lockstep:{channel}"
+        self._rx: deque[can.Message] = deque()
+        self._rx_limit = int(rx_queue_size)
+        self._open = False
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        self._peers = _LOCKSTEP_CHANNELS.setdefault(channel, [])
+        self._peers.append(self)
+        self._open = True
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        ts = time.time()
+        full = False
+        for peer in self._peers:
+            if peer is self:
+                continue
+            if peer._rx_limit and len(peer._rx) >= peer._rx_limit:
+                full = True
+                continue
+            peer._rx.append(
+                can.Message(
+                    timestamp=ts,
+                    arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id,
+                    is_remote_frame=msg.is_remote_frame,
+                    is_error_frame=msg.is_error_frame,
+                    channel=self.channel_id,
+                    dlc=msg.dlc,
+                    data=bytearray(msg.data),
+                    is_fd=msg.is_fd,
+                    is_rx=True,
+                    bitrate_switch=msg.bitrate_switch,
+                    error_state_indicator=msg.error_state_indicator,
+                )
+            )
+        if full:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """The oldest queued frame that passes the filters, or None (never waits: module docstring)."""
+        if not self._open:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        rx = self._rx
+        while rx:
+            msg = rx.popleft()
+            if self._filters is None or self._matches_filters(msg):
+                return msg
+        return None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(0), True
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        if self._open:
+            self._open = False
+            self._rx.clear()
+            self._peers.remove(self)
+            if not self._peers:
+                _LOCKSTEP_CHANNELS.pop(self.channel_id, None)

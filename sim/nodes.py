@@ -141,11 +141,11 @@ class SimNode(Node):
         stepped to the frame's instant: if no command changed the motion meanwhile, the world
         adopts that copy and the frame goes out at its stamp instead of a render time later.
         """
-        if self.mode == "can" and self.config.can.interface == "virtual":
+        if self.mode == "can" and self.config.can.interface in ("virtual", "tileloc_lockstep"):
             self.ctx.log.warning(
                 "bus",
-                "sim: can.interface=virtual is in-process only: a `can` node in another process will not "
-                "hear the emulator (`tileloc sim` switches to tileloc_local; or set it yourself)",
+                f"sim: can.interface={self.config.can.interface} is in-process only: a `can` node in another "
+                "process will not hear the emulator (`tileloc sim` switches to tileloc_local; or set it yourself)",
             )
         cam = self._cadences[CAMERA]
         max_late_ns = int(cam.period_ns)

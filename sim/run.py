@@ -78,16 +78,21 @@ class FastResult:
 
 
 def private_virtual_bus(config: Config) -> Config:
-    """On python-can's in-process `virtual` interface, a channel name of this run's own.
+    """Fast mode's bus: `virtual` becomes `tileloc_lockstep` on a channel of this run's own.
 
-    Virtual channels are process-global: two runs in one process (tests, benchmarks) on
-    `vcan0` would hear each other's frames. The name changes nothing else.
+    `tileloc_lockstep` (sim/canbus.py) is python-can's `virtual` without the per-frame deep copy
+    and the locked queue, which a single-threaded lockstep run does not need (the same frames,
+    in the same order). Its channels are process-global, like `virtual`'s: two runs in one
+    process (tests, benchmarks) on `vcan0` would hear each other's frames, hence the private name.
+    Any other interface is kept as configured.
     """
     if config.can.interface != "virtual":
         return config
     global _RUNS
     _RUNS += 1
-    can_cfg = msgspec.structs.replace(config.can, channel=f"tileloc-fast-{os.getpid()}-{_RUNS}")
+    can_cfg = msgspec.structs.replace(
+        config.can, interface="tileloc_lockstep", channel=f"tileloc-fast-{os.getpid()}-{_RUNS}"
+    )
     return msgspec.structs.replace(config, can=can_cfg)
 
 

@@ -8,6 +8,7 @@ import sys
 import uuid
 
 import can
+import pytest
 
 from tileloc.sim.canbus import bus_dir
 
@@ -66,3 +67,36 @@ def test_a_dead_peer_is_forgotten() -> None:
         assert not stale.exists()
     finally:
         a.shutdown()
+
+
+def test_lockstep_bus_broadcasts_copies_without_echo_and_filters() -> None:
+    """`tileloc_lockstep` (fast mode's bus): `virtual`'s semantics, each receiver its own frame."""
+    ch = _channel()
+    a, b, c = (can.Bus(interface="tileloc_lockstep", channel=ch) for _ in range(3))
+    try:
+        sent = can.Message(arbitration_id=0x601, data=b"\x40\x03\x21\x01\0\0\0\0", is_extended_id=False)
+        a.send(sent)
+        got_b, got_c = b.recv(timeout=0), c.recv(timeout=0)
+        for got in (got_b, got_c):
+            assert got is not None and got.arbitration_id == 0x601 and got.is_rx and not got.is_extended_id
+            assert bytes(got.data) == b"\x40\x03\x21\x01\0\0\0\0" and got.dlc == 8
+        assert got_b is not got_c and got_b is not sent and got_b.data is not sent.data
+        got_b.data[0] = 0xFF  # a receiver changing its frame changes nobody else's
+        assert sent.data[0] == 0x40 and got_c.data[0] == 0x40
+        assert a.recv(timeout=0) is None and b.recv(timeout=1.0) is None  # no echo; never blocks
+        b.set_filters([{"can_id": 0x580, "can_mask": 0x780}])
+        for cid in (0x181, 0x581):
+            c.send(can.Message(arbitration_id=cid, data=b"\x07", is_extended_id=False))
+        got = b.recv(timeout=0)
+        assert got is not None and got.arbitration_id == 0x581 and b.recv(timeout=0) is None
+        assert [m.arbitration_id for m in (a.recv(timeout=0), a.recv(timeout=0))] == [0x181, 0x581]
+    finally:
+        for bus in (a, b, c):
+            bus.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))
+    other = can.Bus(interface="tileloc_lockstep", channel=_channel())
+    try:
+        other.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))  # alone: nobody hears it
+    finally:
+        other.shutdown()
