@@ -6,6 +6,8 @@ facts (`tileloc keys`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from tileloc.runtime import messages as m
 
 PREFIX = "tileloc"
@@ -23,6 +25,36 @@ KEYS: dict[str, tuple[type, str]] = {
     "sim/truth": (m.Truth, "simulated true pose (evaluation and viewer only)"),
     "health/*": (m.Health, "per-node health at 1 Hz: rates, counters, status"),
 }
+
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """How much of a key's past its publishers keep for subscribers that missed it.
+
+    Odometry is integrated, not sampled: a gap in it is bridged only by the a-priori speed bound,
+    which on identical tiles soon spans more than a tile. So its publishers keep the last
+    `cache_samples` (zenoh-ext AdvancedPublisher): after a link loss a subscriber that asks for
+    recovery gets the samples it missed, in order, before the ones that followed; a restarted one
+    asks for the last `history_samples` (a restart's downtime plus the state file's age).
+    """
+
+    cache_samples: int
+    history_samples: int
+
+
+# path → Recovery; 1000 samples are 10 s at the default 100 Hz odometry, 300 are 3 s.
+RECOVERY: dict[str, Recovery] = {
+    "sensors/odometry": Recovery(cache_samples=1000, history_samples=300),
+}
+
+
+def recovery_of(full_key: str) -> Recovery | None:
+    """The Recovery of a concrete key `tileloc/<robot_id>/<path>`, if its path has one."""
+    head, _, rest = full_key.partition("/")
+    if head != PREFIX:
+        return None
+    return RECOVERY.get(rest.partition("/")[2])
 
 
 def key(robot_id: str, path: str) -> str:

@@ -36,11 +36,16 @@ class Input:
     latest=True: sensor semantics, only the newest unhandled message is kept (older ones are
     dropped and counted), so a slow node never works through a backlog. latest=False: a bounded
     FIFO of `depth` messages (commands), the oldest dropped and counted when full.
+
+    recover=True (keys with a `keys.RECOVERY` entry): over Zenoh, samples missed in a link loss are
+    fetched from the publisher's cache and delivered in order, and on start the publisher's recent
+    past is delivered first, so the node must accept (or count) samples older than its start.
     """
 
     handler: str
     latest: bool = True
     depth: int = 16
+    recover: bool = False
 
 
 class Context:

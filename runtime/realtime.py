@@ -115,8 +115,10 @@ async def run_node(
             signalled.set()
             loop.call_soon_threadsafe(wake.set)
 
-    for path in host.specs:
-        bus.subscribe(key(rid, path), lambda _k, payload, path=path: on_payload(path, payload))
+    for path, spec in host.specs.items():
+        bus.subscribe(
+            key(rid, path), lambda _k, payload, path=path: on_payload(path, payload), recover=spec.recover
+        )
 
     host.start()
     tasks: list[asyncio.Task[Any]] = []

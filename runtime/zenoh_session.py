@@ -15,8 +15,10 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+import zenoh.ext
 
 from tileloc.runtime.config import ConfigError, ZenohConfig
+from tileloc.runtime.keys import recovery_of
 from tileloc.runtime.messages import IMAGE, JSON, encode
 
 log = logging.getLogger("tileloc.zenoh")
@@ -72,8 +74,19 @@ def open_session(
             zc = zenoh_config(cfg, mode)
 
 
+# How often an idle recovering publisher tells its last sequence number, so a subscriber also
+# notices a loss at the end of a burst (a stream at 100 Hz reveals it with its next sample anyway).
+HEARTBEAT_S = 0.5
+
+
 class ZenohBus:
-    """Publish/subscribe bytes on one session; publishers declared once per key."""
+    """Publish/subscribe bytes on one session; publishers declared once per key.
+
+    Keys with a `keys.RECOVERY` entry get zenoh-ext's advanced publisher (a cache of recent samples,
+    sequence numbers); a subscriber that asks for `recover` gets the advanced subscriber, which
+    fetches what it missed from that cache and delivers it in order. Stock Zenoh subscribers see
+    the same samples on the same key.
+    """
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
@@ -84,20 +97,52 @@ class ZenohBus:
         pub = self._publishers.get(key)
         if pub is None:
             enc = zenoh.Encoding.APPLICATION_JSON if encoding == JSON else zenoh.Encoding(encoding)
-            pub = self._publishers[key] = self.session.declare_publisher(key, encoding=enc)
+            rec = recovery_of(key)
+            if rec is None:
+                pub = self.session.declare_publisher(key, encoding=enc)
+            else:
+                pub = zenoh.ext.declare_advanced_publisher(
+                    self.session,
+                    key,
+                    encoding=enc,
+                    cache=zenoh.ext.CacheConfig(rec.cache_samples),
+                    sample_miss_detection=zenoh.ext.MissDetectionConfig(
+                        heartbeat=HEARTBEAT_S, sporadic_heartbeat=None
+                    ),
+                    publisher_detection=True,
+                )
+            self._publishers[key] = pub
         pub.put(payload)
 
     def publish(self, key: str, msg: Any) -> None:
         payload, encoding = encode(msg)
         self.put(key, payload, encoding)
 
-    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None]) -> None:
-        """`callback(key, payload)` runs on a Zenoh thread: bridge it, do no work there."""
+    def subscribe(
+        self, key_expr: str, callback: Callable[[str, bytes], None], recover: bool = False
+    ) -> None:
+        """`callback(key, payload)` runs on a Zenoh thread: bridge it, do no work there.
+
+        recover=True on a key with a `keys.RECOVERY` entry: missed samples are fetched and delivered
+        in order (later ones wait for them), and the publishers' last `history_samples` come first.
+        """
 
         def on_sample(sample: zenoh.Sample) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        self._subscribers.append(self.session.declare_subscriber(key_expr, on_sample))
+        rec = recovery_of(key_expr) if recover else None
+        if rec is None:
+            self._subscribers.append(self.session.declare_subscriber(key_expr, on_sample))
+            return
+        self._subscribers.append(
+            zenoh.ext.declare_advanced_subscriber(
+                self.session,
+                key_expr,
+                on_sample,
+                history=zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=rec.history_samples),
+                recovery=zenoh.ext.RecoveryConfig(heartbeat=True, periodic_queries=None),
+            )
+        )
 
     def close(self) -> None:
         for sub in self._subscribers:
