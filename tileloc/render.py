@@ -227,11 +227,20 @@ class FloorRenderer:
         self._maps: OrderedDict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         h, w = camera.height, camera.width
         bank_rng = np.random.default_rng(_NOISE_BANK_SEED)
-        self._noise_bank = bank_rng.standard_normal((h + 97, w + 131), dtype=np.float32)
+        bank = bank_rng.standard_normal((h + 97, w + 131), dtype=np.float32)
+        # The bank under each of the four flips, stored flipped: a flipped crop is then a plain
+        # (positive-stride) slice that OpenCV adds in one pass, with the same values.
+        self._noise_banks = tuple(
+            np.ascontiguousarray(bank[:: -1 if f & 1 else 1, :: -1 if f & 2 else 1]) for f in range(4)
+        )
+        # The banks × σ for the σ used twice in a row (the simulator's fixed camera), built lazily.
+        self._scaled_banks: tuple[float, tuple[np.ndarray, ...]] | None = None
+        self._last_sigma: float | None = None
         cx, cy = camera.centre_px
         self._du = (np.arange(w, dtype=np.float32) - cx)[None, :]
         self._dv = (np.arange(h, dtype=np.float32) - cy)[:, None]
         self._r2 = None
+        self._gains: OrderedDict[tuple[float, ...], np.ndarray] = OrderedDict()
 
     # -- geometry ----------------------------------------------------------------------------------
     def robot_maps(self, tilt_rad: float = 0.0, tilt_axis_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -295,23 +304,50 @@ class FloorRenderer:
             if blur:
                 img = self._blur(img, fx)
             return _jpeg(img, fx.jpeg_quality)
-        f = img.astype(np.float32)
-        if gain is not None:
-            f *= gain
-        if blur:
-            f = self._blur(f, fx)
+        if gain is None and fx.blur_sigma_px > 0:
+            # Conversion and defocus in one pass: astype + GaussianBlur's values (to float rounding).
+            f = _gaussian_blur_to_float(img, fx.blur_sigma_px)
+            if fx.motion_blur_px > 1.0:
+                f = cv2.filter2D(f, -1, self._motion_kernel(fx), borderType=cv2.BORDER_REFLECT)
+        else:
+            f = img.astype(np.float32)
+            if gain is not None:
+                f *= gain
+            if blur:
+                f = self._blur(f, fx)
         if fx.exposure != 1.0:
             f *= np.float32(fx.exposure)
         if fx.noise_sigma > 0:
-            f += self._noise(fx.noise_sigma, rng)
-        out = np.clip(f, 0, 255, out=f)
-        img = cv2.convertScaleAbs(out)  # rounds to nearest, saturating
+            # Noise, clipping to 0..255 and rounding to nearest in one OpenCV pass (saturating).
+            crop, negative = self._noise(fx.noise_sigma, rng)
+            op = cv2.subtract if negative else cv2.add
+            img = op(f, crop, dtype=cv2.CV_8U)
+        else:
+            img = cv2.add(f, 0.0, dtype=cv2.CV_8U)
         return _jpeg(img, fx.jpeg_quality)
 
     def _light(self, fx: Effects) -> np.ndarray | None:
         """Lighting gradient × vignetting × shadow, as one float32 gain image (None if all off)."""
         if not (fx.gradient or fx.vignetting or fx.shadow_fraction):
             return None
+        # Cached: the simulator's lighting is the same every frame (a robustness set's is not).
+        key = (
+            fx.gradient,
+            fx.gradient_angle_rad,
+            fx.vignetting,
+            fx.shadow_fraction,
+            fx.shadow_level,
+            fx.shadow_angle_rad,
+            fx.shadow_edge_px,
+        )
+        cached = self._gains.get(key)
+        if cached is None:
+            cached = self._gains[key] = self._gain_map(fx)
+            if len(self._gains) > 4:
+                self._gains.popitem(last=False)
+        return cached
+
+    def _gain_map(self, fx: Effects) -> np.ndarray:
         cam = self.camera
         half_diag = 0.5 * math.hypot(cam.width, cam.height)
         gain = np.ones((cam.height, cam.width), dtype=np.float32)
@@ -368,20 +404,44 @@ class FloorRenderer:
                     k[yy, xx] += w
         return k / k.sum()
 
-    def _noise(self, sigma: float, rng: np.random.Generator | None) -> np.ndarray:
+    def _noise(self, sigma: float, rng: np.random.Generator | None) -> tuple[np.ndarray, bool]:
+        """(|noise| image, whether to subtract it): a random crop, flip and sign of the bank × σ.
+
+        The same draws, in the same order, as a crop·(±σ) would take; subtracting crop·σ gives
+        exactly what adding crop·(−σ) did.
+        """
         rng = rng if rng is not None else np.random.default_rng()
         cam = self.camera
-        bank = self._noise_bank
-        oy = int(rng.integers(0, bank.shape[0] - cam.height + 1))
-        ox = int(rng.integers(0, bank.shape[1] - cam.width + 1))
-        crop = bank[oy : oy + cam.height, ox : ox + cam.width]
+        h, w = cam.height, cam.width
+        bank_h, bank_w = self._noise_banks[0].shape
+        oy = int(rng.integers(0, bank_h - h + 1))
+        ox = int(rng.integers(0, bank_w - w + 1))
         flip = int(rng.integers(0, 4))
-        if flip & 1:
-            crop = crop[::-1]
-        if flip & 2:
-            crop = crop[:, ::-1]
-        sign = np.float32(sigma if rng.integers(0, 2) else -sigma)
-        return crop * sign
+        negative = not rng.integers(0, 2)
+        # Row/column offsets of the same crop in the flipped bank.
+        ry = bank_h - h - oy if flip & 1 else oy
+        rx = bank_w - w - ox if flip & 2 else ox
+        s32 = np.float32(sigma)
+        if self._scaled_banks is not None and self._scaled_banks[0] == sigma:
+            bank = self._scaled_banks[1][flip]
+            return bank[ry : ry + h, rx : rx + w], negative
+        if self._last_sigma == sigma:
+            self._scaled_banks = (sigma, tuple(b * s32 for b in self._noise_banks))
+        self._last_sigma = sigma
+        return self._noise_banks[flip][ry : ry + h, rx : rx + w] * s32, negative
+
+
+def _gaussian_blur_to_float(img: np.ndarray, sigma: float) -> np.ndarray:
+    """cv2.GaussianBlur(img.astype(float32), (0, 0), sigma, BORDER_REFLECT) without the copy.
+
+    GaussianBlur on float32 is a separable filter with a float32 kernel of size round(8σ + 1) | 1;
+    sepFilter2D converts the uint8 rows itself. The values agree to float32 rounding (OpenCV's
+    vector code may round the last pixels of a row differently; at 640 px wide they are equal),
+    checked in tests/tileloc/test_render.py.
+    """
+    ksize = int(round(sigma * 8 + 1)) | 1
+    k = cv2.getGaussianKernel(ksize, sigma, cv2.CV_32F)
+    return cv2.sepFilter2D(img, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
 
 
 def _untilt(

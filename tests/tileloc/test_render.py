@@ -183,3 +183,44 @@ def test_unknown_condition_and_bad_floor_are_errors() -> None:
         sample_case("fog", np.random.default_rng(0))
     with pytest.raises(ValueError, match="grout_width_tiles"):
         FloorModel(grout_width_tiles=0.7)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 0.7, 1.0, 1.37, 2.0, 3.1])
+def test_fused_defocus_equals_gaussian_blur_of_the_float_image(sigma: float) -> None:
+    """The renderer's one-pass uint8 → float32 defocus gives GaussianBlur's values (to float rounding:
+    OpenCV's vector code may round a row's last pixels differently; at 640 px wide it is exact)."""
+    import cv2
+
+    from tileloc.render import _gaussian_blur_to_float
+
+    img = np.random.default_rng(7).integers(0, 256, size=(97, 131), dtype=np.uint8)
+    ref = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    np.testing.assert_allclose(_gaussian_blur_to_float(img, sigma), ref, rtol=0, atol=1e-4)
+
+
+def test_one_pass_noise_and_quantisation_equal_add_clip_round() -> None:
+    """Noise from the flipped, pre-scaled banks: the pixels of crop·(±σ) added, clipped, rounded."""
+    import cv2
+
+    cam = CameraModel(width=96, height=64, px_per_tile=30.0)
+    fx = Effects(noise_sigma=80.0, blur_sigma_px=1.0, exposure=1.3)  # σ large: both clips happen
+    r = FloorRenderer(cam, FLOOR)
+    for seed in range(12):  # a repeated σ switches to the pre-scaled banks after the first frame
+        pose = (0.3 * seed, 0.7, 0.2 * seed)
+        got = r.render(pose, fx, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)
+        bank = r._noise_banks[0]
+        oy = int(rng.integers(0, bank.shape[0] - cam.height + 1))
+        ox = int(rng.integers(0, bank.shape[1] - cam.width + 1))
+        flip = int(rng.integers(0, 4))
+        crop = bank[oy : oy + cam.height, ox : ox + cam.width]
+        crop = crop[:: -1 if flip & 1 else 1, :: -1 if flip & 2 else 1]
+        sign = np.float32(fx.noise_sigma if rng.integers(0, 2) else -fx.noise_sigma)
+        f = cv2.GaussianBlur(
+            r._sample(pose, fx).astype(np.float32), (0, 0), 1.0, borderType=cv2.BORDER_REFLECT
+        )
+        f *= np.float32(fx.exposure)
+        f += crop * sign
+        want = cv2.convertScaleAbs(np.clip(f, 0, 255))
+        assert np.array_equal(got, want)
+        assert (got == 0).any() and (got == 255).any()
