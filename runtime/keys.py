@@ -43,9 +43,11 @@ class Recovery:
     history_samples: int
 
 
-# path → Recovery; 1000 samples are 10 s at the default 100 Hz odometry, 300 are 3 s.
+# path → Recovery; 1000 samples are 10 s at the default 100 Hz odometry, 500 are 5 s (a supervised
+# restart takes 1 s of backoff plus the interpreter's start, and the state file is up to
+# localizer.state_period_s old).
 RECOVERY: dict[str, Recovery] = {
-    "sensors/odometry": Recovery(cache_samples=1000, history_samples=300),
+    "sensors/odometry": Recovery(cache_samples=1000, history_samples=500),
 }
 
 

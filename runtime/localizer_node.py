@@ -7,8 +7,10 @@ frame has come for `localizer.predict_period_s`, from prediction alone (the set 
 says so), so the controller sees a lost camera as a widening set, not as silence.
 
 The state is persisted (atomic write, `localizer.state_file`, every `state_period_s` of input time)
-and resumed on start: the first input after a restart predicts over the gap with the a-priori
-bounds, so the truth stays enclosed across a crash.
+and resumed on start. Over Zenoh the odometry input is a recovering subscription: the CAN driver's
+cache supplies the samples of the downtime (and of a link loss), frames and compass fixes wait for
+them (`_hold`), so the gap is integrated from odometry as if there had been none; without them it
+is predicted with the a-priori bounds, which still keeps the truth enclosed.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ from tileloc.runtime.node import Context, Input, Node
 from tileloc.vision import TileObserver
 
 _INF = math.inf
-GYRO_FRESH_NS = 100_000_000
+GYRO_FRESH_NS = 100_000_000  # a compass turn rate this close to an odometry stamp checks it for slip
 IMAGE_HOLD_S = 0.1  # a held frame waits this long for odometry to arrive at all (node time)
-IMAGE_HOLD_MAX_S = 0.5  # and never longer than this, odometry or not  # a compass turn rate this close to an odometry stamp checks it for slip
+IMAGE_HOLD_MAX_S = 0.5  # and never longer than this, odometry or not
+STALL_PERIODS = 5  # odometry silent this many of its periods (node time): a backlog may be on its way
 
 
 def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
@@ -69,7 +72,8 @@ class LocalizerNode(Node):
         # Odometry is integrated, not sampled: every sample narrows the inputs between two stamps, so
         # after a stall (link loss, a slow frame) the backlog is worked through in order, not
         # dropped for the newest (which would leave a long span to the a-priori bounds).
-        "sensors/odometry": Input("on_odometry", latest=False, depth=1024),
+        # recover: over Zenoh, what a link loss or a restart cost is fetched from the driver's cache.
+        "sensors/odometry": Input("on_odometry", latest=False, depth=1024, recover=True),
     }
     outputs = ("state/observation", "state/estimate")
     tick_hz = 20.0
@@ -80,6 +84,7 @@ class LocalizerNode(Node):
         self.params = localizer_params(config)
         self.observer = TileObserver(camera_model(config), method=config.camera.vision_method)
         self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None
+        self._resumed = False
         self.loc = self._initial()
         self._last_estimate_ns: int | None = None
         self._last_saved_ns: int | None = None
@@ -94,17 +99,27 @@ class LocalizerNode(Node):
         # waits for it (beyond that span the prediction falls back to the a-priori bounds); normal
         # camera/odometry skew (tens of ms) is far below it, a stall's backlog (seconds) is not.
         self._hold_gap_ns = int(0.5 * self.params.max_prediction_gap_s * 1e9)
-        self._held: tuple[m.Image, int] | None = None  # (frame, node time it was held at)
-        self._last_odometry_ns: int | None = None
-        self._odometry_absent = False  # a held frame was released without odometry: hold no more
+        # kind ("image", "compass") → (measurement, node time it was held at); see `_hold`.
+        self._held: dict[str, tuple[Any, int]] = {}
+        # Resumed: the state's last odometry is where the recovered history must continue, and
+        # measurements wait for it (the odometry has been silent since the crash).
+        self._last_odometry_ns: int | None = self.loc.odometry_stamp_ns if self._resumed else None
+        self._history_floor_ns: int | None = self._last_odometry_ns  # fresh start: set in start()
+        self._odometry_absent = False  # a hold ran out without odometry: nothing waits any more
         self._odometry_rx_ns = 0  # node time the last odometry sample arrived
+        self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
 
     # -- start and persistence -------------------------------------------------------------------
+    def start(self) -> None:
+        if not self._resumed:
+            self._history_floor_ns = self.ctx.now_ns()
+
     def _initial(self) -> Localizer:
         if self.state_path is not None and self.state_path.exists():
             try:
                 saved = json.loads(self.state_path.read_text())
                 loc = Localizer.from_dict(saved["localizer"])
+                self._resumed = True
                 self.ctx.count("resumed")
                 self.ctx.log.warning("resume", f"localizer: resumed from {self.state_path}")
                 return loc
@@ -165,6 +180,8 @@ class LocalizerNode(Node):
             self._last_saved_ns += delta
         if self._last_odometry_ns is not None:
             self._last_odometry_ns += delta
+        if self._history_floor_ns is not None:
+            self._history_floor_ns += delta
         self.ctx.count("clock_steps")
         self.ctx.log.warning(
             "clock", f"localizer: the clock stepped back {-delta / 1e9:.3f} s: state re-based"
@@ -172,6 +189,10 @@ class LocalizerNode(Node):
 
     def on_compass(self, msg: m.Compass) -> None:
         self._clock_step(msg.stamp_ns)
+        if not self._hold("compass", msg):
+            self._take_compass(msg)
+
+    def _take_compass(self, msg: m.Compass) -> None:
         c = self.config.compass
         # The heading was sampled up to latency_s before its stamp: while turning it is that stale.
         bound = max(c.bound_rad, msg.accuracy_rad) + abs(msg.rate_rad_s) * c.latency_s
@@ -180,6 +201,14 @@ class LocalizerNode(Node):
 
     def on_odometry(self, msg: m.Odometry) -> None:
         self._clock_step(msg.stamp_ns)
+        floor = self._history_floor_ns
+        if floor is not None:
+            # The recovering subscription delivers the publisher's recent past first: what is older
+            # than this node's start (or than the resumed state's last sample) is not ours to take.
+            if msg.stamp_ns <= floor:
+                self.ctx.count("odometry_before_start")
+                return
+            self._history_floor_ns = None
         odo = self.config.odometry
         speed_bound = msg.speed_bound_m_s or odo.bound_abs_m_s + odo.bound_rel * abs(msg.speed_m_s)
         turn_bound = (
@@ -203,42 +232,66 @@ class LocalizerNode(Node):
         self._last_odometry_ns = max(msg.stamp_ns, self._last_odometry_ns or 0)
         self._odometry_absent = False
         self._odometry_rx_ns = self.ctx.now_ns()
-        if self._held is not None and self._held[0].stamp_ns - self._last_odometry_ns <= self._hold_gap_ns:
-            msg_held, self._held = self._held[0], None
-            self._take_image(msg_held)
+        last = self._last_odometry_ns
+        self._release(lambda stamp_ns: stamp_ns <= last)
 
     def on_image(self, msg: m.Image) -> None:
-        """Take a frame, or hold it while the odometry up to its stamp is still on its way.
-
-        Zenoh keeps each publisher's order, not the order between publishers: after a stall (link
-        loss) the newest frame can arrive before the odometry backlog of the same seconds. Taken at
-        once, it would be predicted over the whole gap with the a-priori bounds and the backlog then
-        refused as old. So a frame more than `_hold_gap_ns` ahead of the newest odometry waits for
-        it: until `IMAGE_HOLD_S` of node time pass with no odometry arriving (then it is taken to be
-        absent, a dropout, and frames are taken at once until odometry comes again), and never more
-        than `IMAGE_HOLD_MAX_S`; a newer frame replaces a held one.
-        """
         self._clock_step(msg.stamp_ns)
-        held, self._held = self._held, None
+        if not self._hold("image", msg):
+            self._take_image(msg)
+
+    # -- measurements wait for the odometry up to their stamp ----------------------------------------
+    def _hold(self, kind: str, msg: m.Image | m.Compass) -> bool:
+        """Hold a frame or a compass fix while the odometry up to its stamp is still on its way.
+
+        Zenoh keeps each publisher's order, not the order between publishers (nor between a live
+        stream and a recovered history): after a stall (link loss, a restart) the newest frame can
+        arrive before the odometry backlog of the same seconds. Taken at once, it would carry the
+        state past the odometry with extrapolated inputs (0.2 s of them widen the set by about
+        12 cm) that the late samples can no longer narrow. So a measurement waits when it is more
+        than `_hold_gap_ns` ahead of the newest odometry, or ahead of it at all while the odometry
+        has been silent for `_stall_ns`; it is taken once the odometry reaches its stamp, or once
+        `IMAGE_HOLD_S` of node time pass with no odometry arriving (then the odometry is taken to
+        be absent, a dropout, and nothing waits until it comes again), and never later than
+        `IMAGE_HOLD_MAX_S`. A newer one of the same kind replaces a held one (counted superseded).
+        """
+        held = self._held.pop(kind, None)
         if held is not None:
             if not self._hold_expired(held[1]):
-                # A burst (after a stall): the newer frame replaces the held one and waits in its place.
-                self.ctx.count("image_superseded")
-                self._held = (msg, held[1])
-                return
-            # Held for IMAGE_HOLD_S and the odometry did not come: it is absent (a dropout).
-            self._odometry_absent = True
-            self._take_image(held[0])
+                self.ctx.count(f"{kind}_superseded")
+                self._held[kind] = (msg, held[1])
+                return True
+            self._held[kind] = held
+            self._expire()
         last_odo = self._last_odometry_ns
-        if not self._odometry_absent and last_odo is not None and msg.stamp_ns - last_odo > self._hold_gap_ns:
-            self.ctx.count("image_held")
-            self._held = (msg, self.ctx.now_ns())
-            return
-        self._take_image(msg)
+        if self._odometry_absent or last_odo is None:
+            return False
+        ahead_ns = msg.stamp_ns - last_odo
+        stalled = self.ctx.now_ns() - self._odometry_rx_ns > self._stall_ns
+        if ahead_ns > self._hold_gap_ns or (ahead_ns > 0 and stalled):
+            self.ctx.count(f"{kind}_held")
+            self._held[kind] = (msg, self.ctx.now_ns())
+            return True
+        return False
+
+    def _release(self, ready: Any) -> None:
+        """Take the held measurements whose stamp `ready` accepts, oldest first."""
+        for kind, (msg, _) in sorted(self._held.items(), key=lambda kv: kv[1][0].stamp_ns):
+            if ready(msg.stamp_ns):
+                del self._held[kind]
+                if kind == "image":
+                    self._take_image(msg)  # type: ignore[arg-type]
+                else:
+                    self._take_compass(msg)  # type: ignore[arg-type]
+
+    def _expire(self) -> None:
+        """A hold ran out: the odometry is absent; take everything held, oldest first."""
+        self._odometry_absent = True
+        self._release(lambda _stamp_ns: True)
 
     def _hold_expired(self, held_at_ns: int) -> bool:
         """Held for IMAGE_HOLD_S with no odometry arriving meanwhile (while a backlog is being worked
-        through, odometry keeps arriving and the frame keeps waiting for it)."""
+        through, odometry keeps arriving and the measurement keeps waiting for it)."""
         now, hold_ns = self.ctx.now_ns(), IMAGE_HOLD_S * 1e9
         if now - held_at_ns >= IMAGE_HOLD_MAX_S * 1e9:
             return True  # odometry flows but never reaches the frame: do not starve the camera
@@ -283,10 +336,8 @@ class LocalizerNode(Node):
 
     def tick(self) -> None:
         """Without frames, publish the predicted set at predict_period_s so consumers see it grow."""
-        if self._held is not None and self._hold_expired(self._held[1]):
-            msg_held, self._held = self._held[0], None
-            self._odometry_absent = True
-            self._take_image(msg_held)
+        if any(self._hold_expired(at) for _, at in self._held.values()):
+            self._expire()
         stamp = self.loc.stamp_ns
         if stamp is None:
             return

@@ -1035,11 +1035,12 @@ def _real_score(rec: Path, events_ns: list[int], end_ns: int) -> tuple[Score, li
     return sc, recs, log
 
 
-CRASH_ASSUMPTION = (
-    "a crashed can or localizer node leaves seconds without odometry (process start-up): the resumed "
-    "state is predicted over them with the a-priori bounds, which keeps the truth enclosed but spans "
-    "tiles, so tracking is not regained (the tile index is unobservable on identical tiles)"
+CAN_CRASH_ASSUMPTION = (
+    "a crashed can node leaves its restart (about 1.5 s) without odometry at all (the motors stop by "
+    "deadman meanwhile, which the localizer cannot know): that span is predicted with the a-priori "
+    "bounds, which keeps the truth enclosed but may span tiles"
 )
+RELOCK_S = 1.0  # a localizer crash or a link loss must be back to tracking this soon
 
 
 def _launch_recorded_sim(
@@ -1123,6 +1124,10 @@ def run_crashes(quick: bool) -> ScenarioResult:
             "; ".join(why),
         )
     sc, recs, _ = _real_score(rec, [t for _, t in kills], end_ns)
+    for (victim, _), r in zip(kills, recs, strict=True):
+        # The localizer's downtime is bridged by the driver's odometry cache: it must re-lock.
+        if victim == "localizer" and (r is None or r > RELOCK_S):
+            why.append(f"tracking not regained within {RELOCK_S:g} s of the localizer's crash")
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     rec_text = ", ".join(
         f"{v}: {r if r is None else round(r, 2)} s" for (v, _), r in zip(kills, recs, strict=True)
@@ -1130,13 +1135,15 @@ def run_crashes(quick: bool) -> ScenarioResult:
     note = (
         ("FAILED: " + "; ".join(why) + "; " if why else "")
         + f"SIGKILL {', '.join(victims)} {spacing_s:g} s apart during a real-time run; restarts {restarts}; "
-        f"localizer resumed {resumed}x from its state file; recovery to tracking after each kill: {rec_text}; "
+        f"localizer resumed {resumed}x from its state file, the odometry of its downtime recovered from "
+        f"the driver's cache; recovery to tracking after each kill: {rec_text}; "
         f"excluded {sc.excluded}/{sc.frames}, silently wrong {sc.silently_wrong}"
     )
+    can_killed = any(v == "can" for v, _ in kills)
     return ScenarioResult(
         "process_crashes", ok, sc.enclosure_rate, _round(sc.max_time_lost_s),
         _round(None if None in recs or not recs else max(recs)), 0, dict(watcher.peak_mb) if watcher else None,
-        False, note + "; " + CRASH_ASSUMPTION,
+        not can_killed, note + ("; " + CAN_CRASH_ASSUMPTION if can_killed else ""),
     )  # fmt: skip
 
 
@@ -1145,7 +1152,8 @@ def run_link_loss(quick: bool) -> ScenarioResult:
 
     Every link between the nodes goes through that router, so this is a link loss for all of them;
     the nodes keep publishing, and what queued up arrives in a burst. The localizer must take it by
-    stamp (no estimate older than a published one, stale inputs counted), and re-lock.
+    stamp (no estimate older than a published one, stale inputs counted), and re-lock within
+    RELOCK_S of the link's return.
     """
     stall_s = 3.0
     duration_s = 14.0 if quick else 18.0
@@ -1188,6 +1196,8 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     backwards = sum(1 for a, b in zip(stamps, stamps[1:], strict=False) if b < a)
     if backwards:
         why.append(f"{backwards} estimates older than the one before")
+    if not recs or recs[0] is None or recs[0] > RELOCK_S:
+        why.append(f"tracking not regained within {RELOCK_S:g} s of the link's return")
     counters = {k: v for k, v in loc.detail.items() if k.endswith(("_stale", "out_of_order", "_invalid"))}
     n_rej, by = rejections({"localizer": loc})
     dropped = dict(loc.dropped)
@@ -1196,9 +1206,7 @@ def run_link_loss(quick: bool) -> ScenarioResult:
         ("FAILED: " + "; ".join(why) + "; " if why else "")
         + f"router process stopped {stall_s:g} s; estimates never went back in time ({len(stamps)} checked); "
         f"localizer input counters {counters or 'none'}, dropped by the mailbox {dropped or 'none'}; "
-        f"recovery {recs[0] if recs else None} s"
-        + ("" if recs and recs[0] is not None else " (tracking not regained after the stall)")
-        + f"; excluded {sc.excluded}/{sc.frames}"
+        f"recovery {_round(recs[0]) if recs else None} s; excluded {sc.excluded}/{sc.frames}"
     )
     return ScenarioResult(
         "zenoh_link_loss", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
@@ -1333,7 +1341,7 @@ REAL: dict[str, Callable[[bool], ScenarioResult]] = {
 }
 QUICK = (
     "camera_blackout_1s", "frozen_frame", "garbage_frames", "wheel_slip_burst", "odometry_dropout",
-    "clock_step_back", "can_silence", "fuzz_every_key", "process_crashes",
+    "clock_step_back", "can_silence", "fuzz_every_key", "process_crashes", "zenoh_link_loss",
 )  # fmt: skip
 
 

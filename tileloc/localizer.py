@@ -289,6 +289,11 @@ class Localizer:
     def stamp_ns(self) -> int | None:
         return self._t_ns
 
+    @property
+    def odometry_stamp_ns(self) -> int | None:
+        """Stamp of the newest odometry sample taken (None before the first)."""
+        return None if self._odo is None else self._odo[0]
+
     def on_odometry(
         self,
         stamp_ns: int,

@@ -4,6 +4,8 @@ disagreement and queues odometry; the real-time mailbox hands inputs over in arr
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tileloc.runtime import messages as m
@@ -135,7 +137,7 @@ def test_without_odometry_a_held_frame_is_taken_after_the_hold() -> None:
     _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=ls.now_ns, width=64, height=48), pixels))
     assert host.detail.get("image_held") == 1
     ls.run_for(0.2)  # the tick takes it after IMAGE_HOLD_S
-    assert host.node._held is None and host.node.loc.stamp_ns >= NS
+    assert not host.node._held and host.node.loc.stamp_ns >= NS
 
 
 def test_in_a_burst_a_newer_frame_replaces_the_held_one() -> None:
@@ -146,7 +148,85 @@ def test_in_a_burst_a_newer_frame_replaces_the_held_one() -> None:
     for stamp in (2 * NS, 3 * NS):
         pixels = rng.integers(0, 256, (48, 64), dtype=np.uint8)
         _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=stamp, width=64, height=48), pixels))
-    assert host.detail.get("image_superseded") == 1 and host.node._held[0].stamp_ns == 3 * NS
+    assert host.detail.get("image_superseded") == 1 and host.node._held["image"][0].stamp_ns == 3 * NS
     for k in range(51, 151):
         _send(ls, "sensors/odometry", _odo(k * NS // 50))
-    assert host.node._held is None and host.node._last_image_ns == 3 * NS
+    assert not host.node._held and host.node._last_image_ns == 3 * NS
+
+
+def _frame(stamp_ns: int, seed: int) -> m.Image:
+    pixels = np.random.default_rng(seed).integers(0, 256, (48, 64), dtype=np.uint8)
+    return m.Image(m.ImageHeader(stamp_ns=stamp_ns, width=64, height=48), pixels)
+
+
+def test_after_a_stall_even_a_frame_slightly_ahead_waits_until_the_odometry_brackets_it() -> None:
+    # 0.2 s ahead is below the hold gap, but the odometry has been silent (a stall): its backlog is
+    # on the way, and taking the frame now would extrapolate 0.2 s that the backlog cannot undo.
+    ls, host = _rig()
+    loc = host.node.loc
+    for k in range(1, 51):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    ls.run_for(2.0)  # node time goes on, no odometry arrives
+    _send(ls, "camera/image", _frame(NS + NS // 5, 5))
+    assert host.detail.get("image_held") == 1
+    for k in range(51, 60):  # up to 1.18 s: not yet at the frame
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    assert host.node._held and loc.stamp_ns < NS + NS // 5
+    _send(ls, "sensors/odometry", _odo(60 * NS // 50))  # 1.2 s: the frame is bracketed
+    assert not host.node._held and host.node._last_image_ns == NS + NS // 5
+
+
+def test_after_a_stall_a_compass_fix_ahead_of_the_odometry_waits_too() -> None:
+    ls, host = _rig()
+    loc = host.node.loc
+    for k in range(1, 51):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    ls.run_for(2.0)
+    _send(ls, "sensors/compass", m.Compass(stamp_ns=2 * NS, heading_rad=0.0, accuracy_rad=0.02))
+    assert host.detail.get("compass_held") == 1 and loc.stamp_ns == NS
+    for k in range(51, 101):
+        _send(ls, "sensors/odometry", _odo(k * NS // 50))
+    assert not host.node._held and loc.counters.compass_updates >= 1
+    assert "odometry_stale" not in host.detail
+
+
+def test_odometry_from_before_a_fresh_start_is_counted_not_integrated() -> None:
+    # A recovering subscription hands over the driver's recent past first; a fresh localizer's
+    # initial pose holds at its start, so that past is not its to integrate.
+    ls, host = _rig()
+    ls.run_for(3.0)
+    _send(ls, "sensors/odometry", _odo(0))  # stamped at the start (the lockstep clock's 0): the past
+    assert host.detail.get("odometry_before_start") == 1 and host.node.loc.stamp_ns is None
+    _send(ls, "sensors/odometry", _odo(ls.now_ns))
+    assert host.node.loc.stamp_ns == ls.now_ns and host.node._history_floor_ns is None
+
+
+def test_a_resumed_localizer_integrates_the_recovered_odometry_of_its_downtime(tmp_path) -> None:
+    # Crash at 2 s, restart at 4 s; the driver's cache supplies 0-4 s. The resumed state must end as
+    # the one of a localizer that never crashed, not widened by a 2 s a-priori span.
+    sets = {"localizer.state_file": str(tmp_path / "loc.json"), "localizer.state_period_s": "0.1"}
+    samples = [_odo(k * NS // 50, 0.1 + 0.05 * math.sin(k / 20), 0.2) for k in range(1, 201)]
+    ls, host = _rig(**sets)
+    for s in samples[:100]:  # then killed: no stop(), the file holds what was last saved
+        ls.run_for(0.02)
+        _send(ls, "sensors/odometry", s)
+    ref_ls, ref = _rig()
+    for s in samples:
+        ref_ls.run_for(0.02)
+        _send(ref_ls, "sensors/odometry", s)
+
+    ls2, host2 = _rig(**sets)
+    ls2.run_for(4.0)
+    loc = host2.node.loc
+    assert host2.detail.get("resumed") == 1 and loc.stamp_ns < 2 * NS
+    gaps = loc.counters.gaps
+    _send(ls2, "camera/image", _frame(ls2.now_ns, 6))  # the newest frame first, then the history
+    assert host2.detail.get("image_held") == 1
+    for s in samples:
+        _send(ls2, "sensors/odometry", s)
+    assert host2.detail.get("odometry_before_start", 0) >= 1  # the samples the state already had
+    assert "odometry_stale" not in host2.detail
+    assert loc.counters.gaps == gaps  # the downtime was bracketed by samples: no a-priori span
+    assert not host2.node._held and loc.stamp_ns == 4 * NS
+    for (lo, hi), (ref_lo, ref_hi) in zip(loc.boxes[0][:2], ref.node.loc.boxes[0][:2], strict=True):
+        assert hi - lo <= (ref_hi - ref_lo) * (1 + 1e-6)

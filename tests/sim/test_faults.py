@@ -74,6 +74,8 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         "garbage_frames",
         "wheel_slip_burst",
         "clock_step_back",
+        "process_crashes",  # the localizer's downtime is bridged by the driver's odometry cache
+        "zenoh_link_loss",
     ):
         assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
     # Faults that lose odometry break tracking (tile index) but never the enclosure.
