@@ -64,6 +64,7 @@ from tileloc.runtime.messages import (
     Image,
     ImageHeader,
     Odometry,
+    WheelCommand,
     decode,
     encode,
 )
@@ -1332,16 +1333,106 @@ def run_load(quick: bool) -> ScenarioResult:
     )  # fmt: skip
 
 
+def run_command_burst(quick: bool) -> ScenarioResult:
+    """A burst of `cmd/wheels` (tens of thousands, as fast as a client can publish) into a real-time
+    `tileloc sim`, on top of the controller's own commands.
+
+    `cmd/wheels` is a latest-value input of the CAN driver: superseded commands are dropped and
+    counted, the newest goes out on the next poll, memory stays bounded and the driver keeps its
+    odometry rate; the controller's commands take over again after the burst.
+    """
+    from tileloc.runtime.keys import key
+
+    n_burst = 5_000 if quick else 20_000
+    duration_s = 14.0
+    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
+    proc, sets, rid, rec = _launch_recorded_sim(tmp / "burst.mcap", duration_s)
+    why: list[str] = []
+    watcher = None
+    burst_ns: list[int] = []
+    before: Health | None = None
+    after: Health | None = None
+    burst_s = 0.0
+    try:
+        watcher = Watcher(sets, rid)
+        w = watcher
+        if not _nodes_up(w):
+            why.append("nodes never came up")
+        else:
+            time.sleep(4.0)
+            w.sample_memory()
+            before = w.health.get("can")
+            progress(f"command_burst: {n_burst} cmd/wheels as fast as they go")
+            cmd_key = key(rid, "cmd/wheels")
+            t0 = time.monotonic()
+            burst_ns.append(time.time_ns())
+            for i in range(n_burst):
+                w.bus.publish(
+                    cmd_key, WheelCommand(stamp_ns=time.time_ns(), seq=i + 1, left_m_s=0.02, right_m_s=0.02)
+                )
+                if i % 1000 == 0:
+                    w.sample_memory()
+            burst_s = time.monotonic() - t0
+            time.sleep(2.5)  # two health reports after the burst
+            after = w.health.get("can")
+            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
+        restarts = int(
+            w.health.get("supervisor", Health(stamp_ns=0, node="")).detail.get("restarts.can", 0) or 0
+        )
+    finally:
+        if proc.poll() is None:
+            _stop_proc(proc)
+        _out, err = proc.communicate()
+        if watcher is not None:
+            watcher.close()
+    end_ns = time.time_ns()
+    if proc.returncode != 0:
+        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
+    if before is None or after is None or not rec.exists():
+        return ScenarioResult(
+            "command_burst", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
+        )
+    span_s = (after.stamp_ns - before.stamp_ns) / 1e9
+    got = after.received.get("cmd/wheels", 0) - before.received.get("cmd/wheels", 0)
+    dropped = after.dropped.get("cmd/wheels", 0) - before.dropped.get("cmd/wheels", 0)
+    odo_hz = (
+        after.published.get("sensors/odometry", 0) - before.published.get("sensors/odometry", 0)
+    ) / span_s
+    want_hz = watcher.config.odometry.rate_hz if watcher else 0.0
+    if restarts:
+        why.append(f"the can node was restarted {restarts}x")
+    if got + dropped < 0.9 * n_burst:
+        why.append(f"commands unaccounted: sent {n_burst}, received {got} + dropped {dropped}")
+    if dropped == 0:
+        why.append("no command superseded in the burst")
+    if odo_hz < 0.8 * want_hz:
+        why.append(f"odometry fell to {odo_hz:.0f} Hz (configured {want_hz:g})")
+    sc, recs, _ = _real_score(rec, burst_ns, end_ns)
+    ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
+    note = (
+        ("FAILED: " + "; ".join(why) + "; " if why else "")
+        + f"{n_burst} cmd/wheels in {burst_s:.2f} s ({n_burst / max(burst_s, 1e-9):.0f}/s); the can node received "
+        f"{got} (the controller's included) and dropped {dropped} superseded (health.dropped); odometry kept "
+        f"{odo_hz:.0f} Hz over the {span_s:.1f} s around the burst; recovery {_round(recs[0]) if recs else None} s"
+    )
+    return ScenarioResult(
+        "command_burst", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
+        int(dropped), dict(watcher.peak_mb) if watcher else None, True, note,
+    )  # fmt: skip
+
+
 # -- the suite ----------------------------------------------------------------------------------------
 REAL: dict[str, Callable[[bool], ScenarioResult]] = {
     "fuzz_every_key": run_fuzz,
     "process_crashes": run_crashes,
     "zenoh_link_loss": run_link_loss,
     "load_camera_10x": run_load,
+    "command_burst": run_command_burst,
 }
 QUICK = (
     "camera_blackout_1s", "frozen_frame", "garbage_frames", "wheel_slip_burst", "odometry_dropout",
     "clock_step_back", "can_silence", "fuzz_every_key", "process_crashes", "zenoh_link_loss",
+    "command_burst",
 )  # fmt: skip
 
 
