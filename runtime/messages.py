@@ -30,20 +30,52 @@ class Message(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 
 
 def _check_finite(value: Any, where: str) -> None:
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ValueError(f"{where}: {value} is not a finite number")
-    elif isinstance(value, tuple | list):
+    """Raise ValueError naming the first non-finite number (or over-long list) inside `value`.
+
+    Every message is checked when built and when decoded, ~30 times per simulated frame, so the
+    walk builds no path strings until it finds a problem.
+    """
+    problem = _nonfinite(value)
+    if problem is not None:
+        raise ValueError(f"{where}{problem[0]}: {problem[1]}")
+
+
+def _nonfinite(value: Any) -> tuple[str, str] | None:
+    """(path below `value`, what is wrong) of the first problem, or None if all is finite."""
+    t = type(value)
+    if t is float:
+        return None if math.isfinite(value) else ("", f"{value} is not a finite number")
+    if t is int or t is str or t is bool or value is None:
+        return None
+    if isinstance(value, _SEQUENCES):
         if len(value) > MAX_LIST:
-            raise ValueError(f"{where}: {len(value)} items, at most {MAX_LIST}")
+            return "", f"{len(value)} items, at most {MAX_LIST}"
         for i, item in enumerate(value):
-            _check_finite(item, f"{where}[{i}]")
+            ti = type(item)
+            if ti is float:
+                if math.isfinite(item):
+                    continue
+            elif ti is int or ti is str:
+                continue
+            problem = _nonfinite(item)
+            if problem is not None:
+                return f"[{i}]{problem[0]}", problem[1]
     elif isinstance(value, dict):
         for k, item in value.items():
-            _check_finite(item, f"{where}.{k}")
+            problem = _nonfinite(item)
+            if problem is not None:
+                return f".{k}{problem[0]}", problem[1]
+    elif isinstance(value, float):  # a float subclass
+        return None if math.isfinite(value) else ("", f"{value} is not a finite number")
     elif isinstance(value, msgspec.Struct):
         for name in value.__struct_fields__:
-            _check_finite(getattr(value, name), f"{where}.{name}")
+            problem = _nonfinite(getattr(value, name))
+            if problem is not None:
+                return f".{name}{problem[0]}", problem[1]
+    return None
+
+
+_SEQUENCES = (tuple, list)
 
 
 def _check_interval(iv: Interval, where: str) -> None:
@@ -207,7 +239,8 @@ def encode(msg: Message | Image) -> tuple[bytes, str]:
     if isinstance(msg, Image):
         header = _encoder.encode(msg.header)
         pixels = np.ascontiguousarray(msg.pixels, dtype=np.uint8)
-        return _LEN.pack(len(header)) + header + pixels.tobytes(), IMAGE
+        # One copy of the pixels (into the payload), not two (tobytes, then the concatenation).
+        return b"".join((_LEN.pack(len(header)), header, memoryview(pixels).cast("B"))), IMAGE
     return _encoder.encode(msg), JSON
 
 
