@@ -350,7 +350,9 @@ class LocalizerNode(Node):
         stamp = est.stamp_ns if est.stamp_ns is not None else self.ctx.now_ns()
         self.ctx.set_status(est.status)
         self.ctx.set_detail("boxes", len(est.hypotheses))
-        self.ctx.publish("state/estimate", to_message(est, self.size_m, image_stamp_ns, stamp))
+        msg = to_message(est, self.size_m, image_stamp_ns, stamp)
+        msg.published_ns = self.ctx.now_ns()
+        self.ctx.publish("state/estimate", msg)
         self._last_estimate_ns = stamp
         self._save()
 

@@ -140,6 +140,9 @@ class Estimate(Message, kw_only=True):
     y_m: float
     heading_rad: float
     image_stamp_ns: NonNegInt = 0
+    # The localizer's clock when it published this (0: unknown): frame stamp → published is the
+    # latency figure, without the hop to whoever receives it.
+    published_ns: NonNegInt = 0
     counters: dict[str, int] = {}
 
     def __post_init__(self) -> None:

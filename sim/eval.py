@@ -12,7 +12,9 @@ mm in the figures):
 - `lost_fraction`: fraction of estimates with status `lost`; `longest_lost_s` the longest run;
 - `dead_reckoning_rms_error_mm`: odometry speed integrated along the compass heading from the
   first true pose, scored at the same instants, so it sits beside `rms_error_mm` as a baseline;
-- latency: `log_time_ns − image_stamp_ns` of each estimate (in fast mode the sim clock, ~0);
+- latency (`latency_ms_*`): frame stamp → estimate published, `published_ns − image_stamp_ns` of each
+  estimate made from a frame (`log_time_ns` where an old log has no `published_ns`); in fast mode
+  the sim clock, ~0. `delivery_latency_ms_*` adds the hop to the recorder: `log_time_ns − image_stamp_ns`;
 - `tracking_rms_mm`/`tracking_max_mm`: setpoint against the truth at the setpoint's stamp, once the
   path has run `tracking_settle_s` (path time: the drive onto the path is not scored), by
   `tileloc.control.tracking_stats`.
@@ -49,6 +51,8 @@ METRIC_KEYS = (
     "dead_reckoning_rms_error_mm",
     "latency_ms_p50",
     "latency_ms_p99",
+    "delivery_latency_ms_p50",
+    "delivery_latency_ms_p99",
     "tracking_rms_mm",
     "tracking_max_mm",
 )
@@ -210,9 +214,15 @@ def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str,
         if log.estimate_log_ns:
             # Frame stamp → estimate published: only estimates made from a frame.
             from_frame = np.array([ests[i].image_stamp_ns > 0 for i in idx])
-            lat = (np.array(log.estimate_log_ns, dtype=np.int64)[idx] - stamps[idx])[from_frame] / 1e6
+            logged = np.array(log.estimate_log_ns, dtype=np.int64)[idx]
+            published = np.array([ests[i].published_ns for i in idx], dtype=np.int64)
+            published = np.where(published > 0, published, logged)
+            lat = (published - stamps[idx])[from_frame] / 1e6
             out["latency_ms_p50"] = _pct(lat, 50)
             out["latency_ms_p99"] = _pct(lat, 99)
+            delivered = (logged - stamps[idx])[from_frame] / 1e6
+            out["delivery_latency_ms_p50"] = _pct(delivered, 50)
+            out["delivery_latency_ms_p99"] = _pct(delivered, 99)
         if log.odometry and log.compass:
             t0 = int(track.t_ns[0])
             dt_ns, dx, dy = dead_reckoning(

@@ -181,3 +181,13 @@ def test_latency_counts_only_estimates_made_from_a_frame() -> None:
     log.estimate_log_ns.append(int(5.0 * NS) + 900_000_000)
     m = metrics(log, tracking_settle_s=0.0)
     assert m["latency_ms_p99"] == pytest.approx(4.0)
+
+
+def test_latency_is_to_publication_and_delivery_is_to_the_recorder() -> None:
+    log = synthetic()
+    for e in log.estimates:
+        e.published_ns = e.image_stamp_ns + 1_000_000  # published 1 ms after the frame
+    m = metrics(log, tracking_settle_s=0.0)
+    assert m["latency_ms_p50"] == pytest.approx(1.0) and m["latency_ms_p99"] == pytest.approx(1.0)
+    assert m["delivery_latency_ms_p50"] == pytest.approx(3.0)  # the recorder's 2 and 4 ms
+    assert m["delivery_latency_ms_p99"] == pytest.approx(4.0)
