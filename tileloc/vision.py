@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -447,16 +448,12 @@ class TileObserver:
         #    (BLAS). Each family has its own layout (see _family_edges): a block must hold a whole
         #    period along the fold but may be narrow across it, so a camera that sees only two or
         #    three tiles along one axis still gives each family enough blocks.
-        fold_r, tan_c = _family_edges(hr, wr, p)  # family 1: row bands (fold) × column bands
-        fold_c, tan_r = _family_edges(wr, hr, p)  # family 2: column bands (fold) × row bands
+        lay = _fold_layout(hr, wr, p)  # every index array of the fold: they depend on the size only
         inv255 = np.float32(1.0 / 255.0)
-        ind_c = _indicator(tan_c)
-        ind_r = _indicator(tan_r)
-        fam1 = _fold_blocks(e1 @ ind_c, (mask @ ind_c) * inv255, fold_r, rc, p)
-        fam2 = _fold_blocks(e2.T @ ind_r, (mask.T @ ind_r) * inv255, fold_c, cc, p)
-        mom1 = _block_moments(valid, fold_r, tan_c, rc, cc)
-        same = np.array_equal(tan_r, fold_r) and np.array_equal(fold_c, tan_c)  # one 4×4 layout
-        mom2 = mom1 if same else _block_moments(valid, tan_r, fold_c, rc, cc)
+        fam1 = _fold_blocks(e1 @ lay.ind_c, (mask @ lay.ind_c) * inv255, lay.bins1, p)
+        fam2 = _fold_blocks(e2.T @ lay.ind_r, (mask.T @ lay.ind_r) * inv255, lay.bins2, p)
+        mom1 = _block_moments(valid, lay.moments1)
+        mom2 = mom1 if lay.moments2 is None else _block_moments(valid, lay.moments2)
         fam1 += _moment_views(mom1, False)
         fam2 += _moment_views(mom2, True)
         return self._fit(fam1, fam2, theta0, coherence, spread, shaded)
@@ -693,25 +690,74 @@ def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray
     )
 
 
-def _fold_blocks(
-    rowsum: np.ndarray, rowcnt: np.ndarray, fold_edges: np.ndarray, rc: int, p: int
-) -> tuple[np.ndarray, ...]:
+@dataclass(frozen=True)
+class _FoldBins:
+    """Where each (row, tangent band) sum goes in a family's fold: its bin index, and the shape."""
+
+    idx: np.ndarray  # flat bin of every (row, tangent band)
+    n_fold: int  # fold bands
+    n_tan: int  # tangent bands
+
+
+@dataclass(frozen=True)
+class _FoldLayout:
+    """Everything of one fold that depends only on the rotated frame's size (hr, wr) and P.
+
+    Cached (`_fold_layout`): the size follows the heading, which moves little from frame to frame,
+    so the band edges, indicator matrices, fold bins and moment weights (a sixth of the vision's
+    time when rebuilt per frame) are computed once per size.
+    """
+
+    ind_c: np.ndarray  # (wr, column bands) float32: family 1's tangent bands
+    ind_r: np.ndarray  # (hr, row bands) float32: family 2's tangent bands
+    bins1: _FoldBins
+    bins2: _FoldBins
+    moments1: tuple[np.ndarray, np.ndarray]  # (left, right) of _block_moments, family 1's blocks
+    moments2: tuple[np.ndarray, np.ndarray] | None  # family 2's, None when the layouts coincide
+
+
+@lru_cache(maxsize=512)
+def _fold_layout(hr: int, wr: int, p: int) -> _FoldLayout:
+    rc, cc = (hr - 1) // 2, (wr - 1) // 2
+    fold_r, tan_c = _family_edges(hr, wr, p)  # family 1: row bands (fold) × column bands
+    fold_c, tan_r = _family_edges(wr, hr, p)  # family 2: column bands (fold) × row bands
+    same = np.array_equal(tan_r, fold_r) and np.array_equal(fold_c, tan_c)  # one 4×4 layout
+    lay = _FoldLayout(
+        ind_c=_indicator(tan_c),
+        ind_r=_indicator(tan_r),
+        bins1=_fold_bins(hr, fold_r, tan_c.size - 1, rc, p),
+        bins2=_fold_bins(wr, fold_c, tan_r.size - 1, cc, p),
+        moments1=_moment_weights((hr, wr), fold_r, tan_c, rc, cc),
+        moments2=None if same else _moment_weights((hr, wr), tan_r, fold_c, rc, cc),
+    )
+    for a in (lay.ind_c, lay.ind_r, lay.bins1.idx, lay.bins2.idx, *lay.moments1, *(lay.moments2 or ())):
+        a.flags.writeable = False  # shared by every frame of this size
+    return lay
+
+
+def _fold_bins(rows_n: int, fold_edges: np.ndarray, tb: int, rc: int, p: int) -> _FoldBins:
+    """Bin index of every (row, tangent band): fold band × phase (row − rc mod P) × tangent band."""
+    nf = fold_edges.size - 1
+    rows = np.arange(rows_n)
+    band = np.clip(np.searchsorted(fold_edges, rows, side="right") - 1, 0, nf - 1)
+    idx = ((band * p + (rows - rc) % p)[:, None] * tb + np.arange(tb)[None, :]).ravel()
+    return _FoldBins(idx, nf, tb)
+
+
+def _fold_blocks(rowsum: np.ndarray, rowcnt: np.ndarray, bins: _FoldBins, p: int) -> tuple[np.ndarray, ...]:
     """Fold per-row band sums modulo `p` into blocks; per block the local grid phase.
 
     `rowsum`, `rowcnt`: (rows, tangent bands) sums of energy and of valid pixels of each row within
-    each tangent band; `fold_edges` cut the rows into fold bands. Returns (phase in tiles,
-    amplitude, pixel count), each (fold bands, tangent bands); amplitude is the mean profile's
-    fundamental × √pixels, i.e. proportional to the block's SNR. Dividing sums by pixel counts per
-    bin makes the fold exact for any block size (no leakage from the harmonics of a thin line).
+    each tangent band; `bins` (from the fold band edges) cut the rows into fold bands. Returns
+    (phase in tiles, amplitude, pixel count), each (fold bands, tangent bands); amplitude is the
+    mean profile's fundamental × √pixels, i.e. proportional to the block's SNR. Dividing sums by
+    pixel counts per bin makes the fold exact for any block size (no leakage from the harmonics of
+    a thin line).
     """
-    nf = fold_edges.size - 1
-    tb = rowsum.shape[1]
-    rows = np.arange(rowsum.shape[0])
-    band = np.clip(np.searchsorted(fold_edges, rows, side="right") - 1, 0, nf - 1)
-    idx = ((band * p + (rows - rc) % p)[:, None] * tb + np.arange(tb)[None, :]).ravel()
+    nf, tb = bins.n_fold, bins.n_tan
     nbin = nf * p * tb
-    s = np.bincount(idx, weights=rowsum.ravel(), minlength=nbin).reshape(nf, p, tb)
-    c = np.bincount(idx, weights=rowcnt.ravel(), minlength=nbin).reshape(nf, p, tb)
+    s = np.bincount(bins.idx, weights=rowsum.ravel(), minlength=nbin).reshape(nf, p, tb)
+    c = np.bincount(bins.idx, weights=rowcnt.ravel(), minlength=nbin).reshape(nf, p, tb)
     count = c.sum(axis=1)
     covered = (c > 0.5).sum(axis=1)
     ok = (covered == p) & (count >= 4 * p)
@@ -739,17 +785,13 @@ def _carrier(p: int) -> np.ndarray:
     return c
 
 
-def _block_moments(
-    mask: np.ndarray, row_edges: np.ndarray, col_edges: np.ndarray, rc: int, cc: int
-) -> np.ndarray:
-    """Σ mask·q_r^i·q_c^j per block (i, j ≤ 2), as a (3·row bands)×(3·col bands) matrix.
-
-    Computed on a 2× subsampled mask: these are smooth geometric quantities.
-    """
+def _moment_weights(
+    shape: tuple[int, int], row_edges: np.ndarray, col_edges: np.ndarray, rc: int, cc: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) with left @ (mask[::2, ::2] @ right) = `_block_moments` (see there)."""
     br, bc = row_edges.size - 1, col_edges.size - 1
-    ms = mask[::2, ::2].astype(np.float64)  # a common scale (255) cancels in the moments' ratios
-    r_idx = np.arange(0, mask.shape[0], 2)
-    c_idx = np.arange(0, mask.shape[1], 2)
+    r_idx = np.arange(0, shape[0], 2)
+    c_idx = np.arange(0, shape[1], 2)
     q_r = (r_idx - rc).astype(np.float64)
     q_c = (c_idx - cc).astype(np.float64)
     rb = np.searchsorted(row_edges, r_idx, side="right") - 1
@@ -758,6 +800,17 @@ def _block_moments(
     ind_c = (cb[:, None] == np.arange(bc)[None, :]).astype(np.float64)  # (cols_s, col bands)
     right = np.concatenate([ind_c, ind_c * q_c[:, None], ind_c * (q_c * q_c)[:, None]], axis=1)
     left = np.concatenate([ind_r, ind_r * q_r[None, :], ind_r * (q_r * q_r)[None, :]], axis=0)
+    return left, right
+
+
+def _block_moments(mask: np.ndarray, weights: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Σ mask·q_r^i·q_c^j per block (i, j ≤ 2), as a (3·row bands)×(3·col bands) matrix.
+
+    Computed on a 2× subsampled mask: these are smooth geometric quantities. `weights` from
+    `_moment_weights` (the block layout and the q powers).
+    """
+    left, right = weights
+    ms = mask[::2, ::2].astype(np.float64)  # a common scale (255) cancels in the moments' ratios
     return left @ (ms @ right)
 
 
