@@ -255,6 +255,9 @@ _SHADING_CURVATURE_PER_TILE2 = 0.3
 _SHADING_EDGE_HALF_WIDTH_TILES = 0.4
 # Grey-level offset of the log image (keeps log finite and the noise of near-black pixels bounded).
 _LOG_OFFSET = 8.0
+# log(g + offset) of every grey level g, float32 (cv2.log's values): the log image is a table
+# look-up of the uint8 frame, a fifth of the cost of converting and taking the log per pixel.
+_LOG_LUT = cv2.log(np.arange(256, dtype=np.float32) + np.float32(_LOG_OFFSET)).reshape(1, 256)
 # Bound = K·(standard error of the fit) + floor; see TileObserver._bound for the calibration.
 _BOUND_K = 8.0
 _BOUND_FLOOR_PX = 0.2
@@ -484,10 +487,10 @@ class TileObserver:
         h, w = work.shape[0] // f, work.shape[1] // f
         low = cv2.resize(work, (w, h), interpolation=cv2.INTER_AREA)
         p_low = self._period / f
-        ll = cv2.log(low.astype(np.float32) + np.float32(_LOG_OFFSET))
+        ll = cv2.LUT(low, _LOG_LUT)
         sx, sy = self._local_slope(ll, p_low / 2.0)
         grad = cv2.magnitude(sx, sy) * np.float32(p_low)  # per tile
-        jf = cv2.log(work.astype(np.float32) + np.float32(_LOG_OFFSET))
+        jf = cv2.LUT(work, _LOG_LUT)
         if not (grad > _SHADING_EDGE_PER_TILE).any():
             return jf  # evenly lit (most frames): nothing to mask
         # Curvature (the Hessian's norm, per tile²): ~0 for a gradient, small for vignetting,

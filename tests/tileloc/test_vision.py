@@ -244,3 +244,16 @@ def test_estimate_px_per_tile_without_grid_or_with_bad_input() -> None:
         estimate_px_per_tile(np.zeros((480, 640), np.float64))
     with pytest.raises(ValueError, match="2-D"):
         estimate_px_per_tile(np.zeros((480, 640, 3), np.uint8))
+
+
+def test_log_image_table_equals_the_per_pixel_log() -> None:
+    """The log frame is a table look-up: the same float32 values as converting and taking cv2.log."""
+    import cv2
+
+    from tileloc.vision import _LOG_LUT, _LOG_OFFSET
+
+    rng = np.random.default_rng(3)
+    for shape in ((240, 320), (30, 40), (123, 77)):
+        work = rng.integers(0, 256, size=shape, dtype=np.uint8)
+        want = cv2.log(work.astype(np.float32) + np.float32(_LOG_OFFSET))
+        assert np.array_equal(cv2.LUT(work, _LOG_LUT), want)
