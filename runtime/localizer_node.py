@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,42 @@ def to_message(est: CoreEstimate, size_m: float, image_stamp_ns: int, stamp_ns: 
     )
 
 
+class FrameTiming:
+    """Where a frame's latency goes, in node time: stamp → arrival (camera and transport), arrival →
+    estimate published (waiting, vision, localizer). Reported in health as p50/p99 over the last
+    `window` frames, so a slow pipeline says which half is slow."""
+
+    def __init__(self, window: int = 100, every: int = 30) -> None:
+        self._arrived: dict[int, int] = {}  # frame stamp → node time it arrived
+        self._age_ms: deque[float] = deque(maxlen=window)
+        self._handle_ms: deque[float] = deque(maxlen=window)
+        self._every = every
+        self._n = 0
+
+    def arrived(self, stamp_ns: int, now_ns: int) -> None:
+        if len(self._arrived) > 64:  # frames dropped or refused never publish: forget the oldest
+            self._arrived.pop(next(iter(self._arrived)))
+        self._arrived[stamp_ns] = now_ns
+        self._age_ms.append((now_ns - stamp_ns) / 1e6)
+
+    def published(self, stamp_ns: int, now_ns: int) -> dict[str, float] | None:
+        """Note a frame's estimate; every `every` frames, the figures to report."""
+        rx = self._arrived.pop(stamp_ns, None)
+        if rx is None:
+            return None
+        self._handle_ms.append((now_ns - rx) / 1e6)
+        self._n += 1
+        if self._n % self._every:
+            return None
+        age, handle = np.asarray(self._age_ms), np.asarray(self._handle_ms)
+        return {
+            "frame_age_ms_p50": round(float(np.percentile(age, 50)), 2),
+            "frame_age_ms_p99": round(float(np.percentile(age, 99)), 2),
+            "frame_handling_ms_p50": round(float(np.percentile(handle, 50)), 2),
+            "frame_handling_ms_p99": round(float(np.percentile(handle, 99)), 2),
+        }
+
+
 class LocalizerNode(Node):
     name = "localizer"
     inputs = {
@@ -108,6 +145,7 @@ class LocalizerNode(Node):
         self._odometry_absent = False  # a hold ran out without odometry: nothing waits any more
         self._odometry_rx_ns = 0  # node time the last odometry sample arrived
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
+        self._timing = FrameTiming()
 
     # -- start and persistence -------------------------------------------------------------------
     def start(self) -> None:
@@ -237,6 +275,7 @@ class LocalizerNode(Node):
 
     def on_image(self, msg: m.Image) -> None:
         self._clock_step(msg.stamp_ns)
+        self._timing.arrived(msg.stamp_ns, self.ctx.now_ns())
         if not self._hold("image", msg):
             self._take_image(msg)
 
@@ -353,6 +392,9 @@ class LocalizerNode(Node):
         msg = to_message(est, self.size_m, image_stamp_ns, stamp)
         msg.published_ns = self.ctx.now_ns()
         self.ctx.publish("state/estimate", msg)
+        if image_stamp_ns:
+            for name, value in (self._timing.published(image_stamp_ns, msg.published_ns) or {}).items():
+                self.ctx.set_detail(name, value)
         self._last_estimate_ns = stamp
         self._save()
 

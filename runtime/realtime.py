@@ -13,6 +13,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -90,6 +91,19 @@ def sd_notify(state: str) -> bool:
         return False
 
 
+def one_opencv_thread() -> None:
+    """One OpenCV worker thread in a node process that uses OpenCV.
+
+    The nodes run side by side on few cores (two on this machine, the robot's are shared too), so
+    OpenCV's parallel loops wait for a worker thread that another node's process holds: with the
+    other core busy, vision took 2.8 ms median and 17.7 ms p99 with OpenCV's default 2 threads,
+    1.9 ms and 9.0 ms with one (1.5 ms either way on an idle machine).
+    """
+    cv2 = sys.modules.get("cv2")  # only where the node's own imports brought it in
+    if cv2 is not None:
+        cv2.setNumThreads(1)
+
+
 async def run_node(
     node_cls: type[Node],
     config: Config,
@@ -108,6 +122,7 @@ async def run_node(
         host.note_dropped(path, n)
 
     mailbox = Mailbox(host.specs, on_drop)
+    one_opencv_thread()
 
     def on_payload(path: str, payload: bytes) -> None:  # Zenoh thread
         mailbox.put(path, payload)

@@ -160,3 +160,21 @@ def test_a_corrupt_state_file_is_reported_and_the_prior_used(tmp_path: Path, jun
     host = ls.add(LocalizerNode)
     assert host.detail.get("resume_failed") == 1
     assert host.node.loc.stamp_ns is None
+
+
+def test_frame_timing_splits_latency_into_arrival_and_handling() -> None:
+    from tileloc.runtime.localizer_node import FrameTiming
+
+    timing = FrameTiming(window=100, every=30)
+    figures = None
+    for k in range(30):
+        stamp = k * 33_000_000
+        timing.arrived(stamp, stamp + 2_000_000)  # 2 ms camera + transport
+        figures = timing.published(stamp, stamp + 5_000_000)  # 3 ms in the localizer
+    assert figures == {
+        "frame_age_ms_p50": 2.0,
+        "frame_age_ms_p99": 2.0,
+        "frame_handling_ms_p50": 3.0,
+        "frame_handling_ms_p99": 3.0,
+    }
+    assert timing.published(12345, 0) is None  # never arrived: nothing to say
