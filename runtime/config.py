@@ -206,6 +206,9 @@ class SimConfig(Section):
     truth_hz: Pos = 100.0
     # How often the sim node serves the CAN emulator (answers SDOs, sends SBG frames).
     can_poll_hz: Pos = 200.0
+    # Real time: the sim node's process runs at this niceness (added, 0-19), so on a laptop's few
+    # cores the robot's nodes get the CPU first, as they have it to themselves on the robot.
+    nice: Annotated[int, msgspec.Meta(ge=0, le=19)] = 10
     # Saturn drive train: first-order motor lag, wheel acceleration limit, and ground slip
     # (ground speed = wheel speed × (1 − s), s wandering in [0, odometry.slip] with this time scale).
     motor_tau_s: NonNeg = 0.08

@@ -22,6 +22,7 @@ import asyncio
 import copy
 import logging
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -147,6 +148,7 @@ class SimNode(Node):
                 f"sim: can.interface={self.config.can.interface} is in-process only: a `can` node in another "
                 "process will not hear the emulator (`tileloc sim` switches to tileloc_local; or set it yourself)",
             )
+        self._yield_cpu()
         cam = self._cadences[CAMERA]
         max_late_ns = int(cam.period_ns)
         while True:
@@ -165,6 +167,23 @@ class SimNode(Node):
             except Exception as exc:  # keep the world running; the count shows the problem
                 self.ctx.count("event_error")
                 self.ctx.log.warning("event", f"sim: event failed: {exc!r}")
+
+    def _yield_cpu(self) -> None:
+        """Real time only: lower this process's priority by `sim.nice`.
+
+        The simulator stands in for the physical world, which costs a robot no CPU; here it shares
+        the cores with the nodes it feeds, and its physics, CAN emulation and rendering ahead
+        preempted the localizer. Niced, it yields: in back-to-back 20 s runs the frame → estimate
+        latency p99 went from 15.6 and 11.2 ms to 14.1 and 8.7 ms, and frames still went out on
+        time (frame age p99 6.7 and 5.5 ms against 9.8 and 6.3).
+        """
+        nice = self.config.sim.nice
+        if not nice:
+            return
+        try:
+            self.ctx.set_detail("nice", os.nice(nice))
+        except OSError as exc:
+            self.ctx.log.warning("nice", f"sim: cannot lower the priority by {nice}: {exc}")
 
     def _render_ahead(self, due_ns: int) -> None:
         assert self.world is not None and self.camera is not None

@@ -27,5 +27,7 @@ def test_realtime_run_records_and_evaluates(
     figures = json.loads(out.stdout.strip().splitlines()[-1])
     assert figures["nodes"] == "sim,can,localizer,controller"
     assert figures["frames"] > 100
+    sim_health = [r for r in read_mcap(rec, images=False) if r.key.endswith("health/sim")]
+    assert sim_health and b'"nice":10' in sim_health[-1].payload  # the simulator yields the CPU
     keys = {r.key for r in read_mcap(rec, images=False)}
     assert {"sim/truth", "state/estimate", "sensors/compass", "sensors/odometry", "health/can"} <= keys
