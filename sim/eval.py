@@ -3,8 +3,10 @@
 `metrics(log)` is pure (a `Log` of decoded messages in, a dict of figures out); `load_log(path)`
 reads an MCAP file into a Log. Definitions (units in the names; positions are metres on the wire,
 mm in the figures):
-- the truth at an estimate is interpolated (linearly; heading unwrapped) at its `image_stamp_ns`
-  (or its `stamp_ns` when it has none); estimates outside the truth's time span are not scored;
+- the truth at an estimate is interpolated (linearly; heading unwrapped) at its `stamp_ns`, the
+  time its set holds: a frame that arrived after odometry had carried the state past its stamp is
+  applied as a delayed measurement, and the set then holds at the later time, not at the frame's;
+  estimates outside the truth's time span are not scored;
 - `enclosure_rate`: fraction of estimates whose union of hypothesis boxes contains the true pose,
   heading compared modulo 2π;
 - widths: the larger side of the hull in x/y (mm), the hull's heading width (deg), over the
@@ -188,7 +190,8 @@ def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str,
     track = TruthTrack(log.truth)
     out: dict[str, Any] = dict.fromkeys(METRIC_KEYS)
     ests = log.estimates
-    stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in ests], dtype=np.int64)
+    stamps = np.array([e.stamp_ns for e in ests], dtype=np.int64)
+    frame_stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in ests], dtype=np.int64)
     scored = track.covers(stamps) if len(ests) else np.zeros(0, dtype=bool)
     idx = np.flatnonzero(scored)
     out["frames"] = int(len(idx))
@@ -217,10 +220,10 @@ def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str,
             logged = np.array(log.estimate_log_ns, dtype=np.int64)[idx]
             published = np.array([ests[i].published_ns for i in idx], dtype=np.int64)
             published = np.where(published > 0, published, logged)
-            lat = (published - stamps[idx])[from_frame] / 1e6
+            lat = (published - frame_stamps[idx])[from_frame] / 1e6
             out["latency_ms_p50"] = _pct(lat, 50)
             out["latency_ms_p99"] = _pct(lat, 99)
-            delivered = (logged - stamps[idx])[from_frame] / 1e6
+            delivered = (logged - frame_stamps[idx])[from_frame] / 1e6
             out["delivery_latency_ms_p50"] = _pct(delivered, 50)
             out["delivery_latency_ms_p99"] = _pct(delivered, 99)
         if log.odometry and log.compass:
@@ -310,7 +313,7 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
             cv2.LINE_AA,
         )
     if len(track) and log.estimates:
-        stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in log.estimates], dtype=np.int64)
+        stamps = np.array([e.stamp_ns for e in log.estimates], dtype=np.int64)
         cov = track.covers(stamps)
         if cov.any():
             tx, ty, _ = track.at(stamps[cov])

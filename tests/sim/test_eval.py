@@ -191,3 +191,22 @@ def test_latency_is_to_publication_and_delivery_is_to_the_recorder() -> None:
     assert m["latency_ms_p50"] == pytest.approx(1.0) and m["latency_ms_p99"] == pytest.approx(1.0)
     assert m["delivery_latency_ms_p50"] == pytest.approx(3.0)  # the recorder's 2 and 4 ms
     assert m["delivery_latency_ms_p99"] == pytest.approx(4.0)
+
+
+def test_an_estimate_is_scored_where_its_set_holds_not_at_its_frame() -> None:
+    # A delayed frame (stamp 1.0 s) applied to a state already at 1.02 s: the set holds at 1.02 s,
+    # 20 mm further along at 1 m/s; scored at the frame's stamp it would look like a miss.
+    log = Log()
+    for i in range(0, 300):
+        t = i / 100
+        log.truth.append(Truth(stamp_ns=int(t * NS), x_m=1.0 * t, y_m=0.0, heading_rad=0.0))
+    box = ((1.019, 1.021), (-0.001, 0.001), (-0.01, 0.01))
+    est = Estimate(
+        stamp_ns=int(1.02 * NS), status="tracking", hypotheses=[Hypothesis(box=box)], hull=box,
+        x_m=1.02, y_m=0.0, heading_rad=0.0, image_stamp_ns=int(1.0 * NS),
+    )  # fmt: skip
+    log.estimates.append(est)
+    log.estimate_log_ns.append(int(1.03 * NS))
+    m = metrics(log, tracking_settle_s=0.0)
+    assert m["enclosure_rate"] == 1.0 and m["rms_error_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert m["latency_ms_p50"] == pytest.approx(30.0)  # latency still from the frame's stamp
