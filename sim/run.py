@@ -23,7 +23,7 @@ from typing import Any
 import msgspec
 
 from tileloc.runtime.config import Config
-from tileloc.runtime.keys import key
+from tileloc.runtime.keys import KEYS, key
 from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
 from tileloc.runtime.node import Node, resolve_node
@@ -198,7 +198,15 @@ class ZenohRecorder:
         self.dropped = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
-        bus.subscribe(key(robot_id, "**"), self._on_sample)
+        if self.writer.image_every == 0:
+            # No frames wanted: do not take them at all (300 kB each, 30 a second, a second copy
+            # for the router to send and this process to receive, beside the localizer's); every
+            # other key of the contract is still recorded.
+            for path in KEYS:
+                if path != "camera/image":
+                    bus.subscribe(key(robot_id, path), self._on_sample)
+        else:
+            bus.subscribe(key(robot_id, "**"), self._on_sample)
 
     def _on_sample(self, full_key: str, payload: bytes) -> None:
         try:
