@@ -88,6 +88,6 @@ def test_record_replay_eval_reproduces_the_runs_metrics(tmp_path: Path) -> None:
     assert sorted(before) == sorted(after)
 
     a, b = _eval(original), _eval(replayed)
-    accuracy = {k for k in a if not k.startswith("latency")}
+    accuracy = {k for k in a if "latency" not in k}  # log times are the replay's wall clock
     assert accuracy and a["frames"] > 60
     assert {k: b[k] for k in accuracy} == pytest.approx({k: a[k] for k in accuracy}, rel=1e-9, nan_ok=True)
