@@ -1036,12 +1036,11 @@ def _real_score(rec: Path, events_ns: list[int], end_ns: int) -> tuple[Score, li
     return sc, recs, log
 
 
-CAN_CRASH_ASSUMPTION = (
-    "a crashed can node leaves its restart (about 1.5 s) without odometry at all (the motors stop by "
-    "deadman meanwhile, which the localizer cannot know): that span is predicted with the a-priori "
-    "bounds, which keeps the truth enclosed but may span tiles"
+CAN_CRASH_NOTE = (
+    "a crashed can node leaves its restart (about 1.5 s) without odometry at all: between frames the "
+    "a-priori speed bound grows the set by far less than half a tile, so the frames alone keep the tile"
 )
-RELOCK_S = 1.0  # a localizer crash or a link loss must be back to tracking this soon
+RELOCK_S = 1.0  # after any node's crash or a link loss: back to tracking this soon
 
 
 def _launch_recorded_sim(
@@ -1126,9 +1125,9 @@ def run_crashes(quick: bool) -> ScenarioResult:
         )
     sc, recs, _ = _real_score(rec, [t for _, t in kills], end_ns)
     for (victim, _), r in zip(kills, recs, strict=True):
-        # The localizer's downtime is bridged by the driver's odometry cache: it must re-lock.
-        if victim == "localizer" and (r is None or r > RELOCK_S):
-            why.append(f"tracking not regained within {RELOCK_S:g} s of the localizer's crash")
+        # The localizer's downtime is bridged by the driver's odometry cache, the driver's by the frames.
+        if r is None or r > RELOCK_S:
+            why.append(f"tracking not regained within {RELOCK_S:g} s of the {victim} crash")
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     rec_text = ", ".join(
         f"{v}: {r if r is None else round(r, 2)} s" for (v, _), r in zip(kills, recs, strict=True)
@@ -1144,7 +1143,7 @@ def run_crashes(quick: bool) -> ScenarioResult:
     return ScenarioResult(
         "process_crashes", ok, sc.enclosure_rate, _round(sc.max_time_lost_s),
         _round(None if None in recs or not recs else max(recs)), 0, dict(watcher.peak_mb) if watcher else None,
-        not can_killed, note + ("; " + CAN_CRASH_ASSUMPTION if can_killed else ""),
+        True, note + ("; " + CAN_CRASH_NOTE if can_killed else ""),
     )  # fmt: skip
 
 
