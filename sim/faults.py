@@ -10,7 +10,7 @@ processes under the supervisor and do to them what happens on a robot (SIGKILL, 
 Figures (per scenario; `None` where a figure has no data):
 - `enclosure_rate`: fraction of the run's estimates (fault included) whose union of boxes holds the
   true pose (`tileloc.sim.eval.encloses`, truth from `eval.TruthTrack`) at the estimate's `stamp_ns`,
-  the time its set holds (see `score` for why not `eval.metrics`, which scores at the frame's stamp);
+  the time its set holds, as `eval.metrics` scores it (a cross-check in the note);
 - `max_time_lost_s`: the longest stretch (log time) without a `tracking` estimate after the first
   one: silence, `ambiguous` and `lost` all count as lost;
 - `recovery_time_s`: fault end → first `tracking` estimate whose best box (most supported, larger
@@ -146,7 +146,7 @@ class Score:
     statuses_in_fault: set[str]
     max_estimate_gap_s: float | None  # longest silence between estimates (log time), fault included
     frames: int
-    eval_enclosure_rate: float | None  # eval.metrics' figure (truth at the frame's stamp)
+    eval_enclosure_rate: float | None  # eval.metrics' figure, the same definition (a cross-check)
 
 
 def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end_ns: int) -> Score:
@@ -156,8 +156,8 @@ def score(log: ev.Log, fault_start_ns: int | None, fault_end_ns: int | None, end
     ests = log.estimates
     log_ns = np.array(log.estimate_log_ns, dtype=np.int64)
     # The set holds at the estimate's stamp_ns, which is later than its frame's image_stamp_ns when
-    # the frame was applied as a delayed measurement (the state was already past it); eval.metrics
-    # scores at image_stamp_ns, so it can call a correct set wrong there. Score at stamp_ns.
+    # the frame was applied as a delayed measurement (the state was already past it): scored there,
+    # as eval.metrics does; this loop also counts the misses and the silently wrong ones.
     stamps = np.array([e.stamp_ns for e in ests], dtype=np.int64)
     covered = track.covers(stamps) if ests else np.zeros(0, dtype=bool)
     silently_wrong = excluded = 0
@@ -387,7 +387,7 @@ def run_fast_fault(fault: FastFault, quick: bool, extra_overrides: list[str] | N
         if sc.pre_median_width_mm
         else "no pre-fault width",
         f"excluded {sc.excluded}/{sc.frames}",
-        f"eval.metrics enclosure (truth at frame stamps) {sc.eval_enclosure_rate}",
+        f"eval.metrics enclosure {sc.eval_enclosure_rate}",
         f"rejected: {_top(by)}",
         f"wall {time.perf_counter() - wall0:.0f} s",
     ]
@@ -483,10 +483,10 @@ def _wheel_slip(factor: float, both: bool = False) -> Callable[[Rig], None]:
     return install
 
 
-TRACKING_NEEDS_ODOMETRY = (
-    "tracking tile crossings needs odometry between frames (core: the error between two observations "
-    "must stay below half a tile); with the a-priori speed bound a run of unreadable frames can split "
-    "the set across tiles, and then it stays ambiguous (enclosure holds, tracking is not regained)"
+FRAMES_KEEP_THE_TILE = (
+    "between two frames the a-priori speed/turn bounds grow the set by far less than half a tile, so "
+    "readable frames alone keep the tile (the core's condition); a run of unreadable frames during "
+    "such a dropout could split the set across tiles, and then it would stay ambiguous (not this fault)"
 )
 
 
@@ -689,9 +689,8 @@ FAST_FAULTS: list[FastFault] = [
         "odometry_dropout",
         lambda r: _drop(r, "sensors/odometry"),
         2.0,
-        False,
-        "no odometry: a-priori speed/turn bounds between frames; " + TRACKING_NEEDS_ODOMETRY,
-        recovery_limit_s=None,
+        True,
+        "no odometry: a-priori speed/turn bounds between frames; " + FRAMES_KEEP_THE_TILE,
         must_enclose=True,
     ),
     FastFault(
@@ -741,10 +740,9 @@ FAST_FAULTS: list[FastFault] = [
         "can_silence",
         _can_fault(silent={"front", "back", "compass"}),
         2.0,
-        False,
+        True,
         "no CAN device answers or sends (motor controllers and SBG); motors stopped by the controllers' watchdog; "
-        + TRACKING_NEEDS_ODOMETRY,
-        recovery_limit_s=None,
+        + FRAMES_KEEP_THE_TILE,
         must_enclose=True,
         shows=_can_shows("degraded", "bus-down"),
         after_s=4.0,
@@ -761,10 +759,9 @@ FAST_FAULTS: list[FastFault] = [
         "can_bus_off",
         _can_fault(error_frame_hz=50.0, error_class=0x40, silent={"front", "back", "compass"}),
         2.0,
-        False,
+        True,
         "bus-off: bus-off error frames and nothing else gets through; motors stopped by the controllers' watchdog; "
-        + TRACKING_NEEDS_ODOMETRY,
-        recovery_limit_s=None,
+        + FRAMES_KEEP_THE_TILE,
         must_enclose=True,
         shows=_can_shows("bus-off"),
     ),

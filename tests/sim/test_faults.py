@@ -78,9 +78,10 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         "zenoh_link_loss",
     ):
         assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
-    # Faults that lose odometry break tracking (tile index) but never the enclosure.
+    # Faults that lose odometry: the frames alone keep the tile, so they must re-lock too.
     for name in ("odometry_dropout", "can_silence"):
-        assert not by[name]["assumptions_hold"] and by[name]["enclosure_rate"] == 1.0
+        assert by[name]["assumptions_hold"] and by[name]["enclosure_rate"] == 1.0
+        assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
 
 
 def test_rejections_are_counted(report: dict) -> None:
