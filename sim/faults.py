@@ -1015,6 +1015,11 @@ def _stop_proc(proc: subprocess.Popen[Any], timeout_s: float = 30.0) -> None:
             proc.wait()
 
 
+def _failed(why: list[str]) -> str:
+    """The note's opening when a real-process scenario failed a check: what failed, first."""
+    return "FAILED: " + "; ".join(why) + "; " if why else ""
+
+
 def _real_score(rec: Path, events_ns: list[int], end_ns: int) -> tuple[Score, list[float | None], ev.Log]:
     """Score a recorded real-time run; recovery after each event (a crash, a stall), in wall time."""
     log = ev.load_log(rec)
@@ -1130,7 +1135,7 @@ def run_crashes(quick: bool) -> ScenarioResult:
         f"{v}: {r if r is None else round(r, 2)} s" for (v, _), r in zip(kills, recs, strict=True)
     )
     note = (
-        ("FAILED: " + "; ".join(why) + "; " if why else "")
+        _failed(why)
         + f"SIGKILL {', '.join(victims)} {spacing_s:g} s apart during a real-time run; restarts {restarts}; "
         f"localizer resumed {resumed}x from its state file, the odometry of its downtime recovered from "
         f"the driver's cache; recovery to tracking after each kill: {rec_text}; "
@@ -1200,7 +1205,7 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     dropped = dict(loc.dropped)
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     note = (
-        ("FAILED: " + "; ".join(why) + "; " if why else "")
+        _failed(why)
         + f"router process stopped {stall_s:g} s; estimates never went back in time ({len(stamps)} checked); "
         f"localizer input counters {counters or 'none'}, dropped by the mailbox {dropped or 'none'}; "
         f"recovery {_round(recs[0]) if recs else None} s; excluded {sc.excluded}/{sc.frames}"
@@ -1318,7 +1323,7 @@ def run_load(quick: bool) -> ScenarioResult:
         why.append(f"RSS grew {growth:.0f} MB in the second half")
     ok = not why and enclosure == 1.0
     note = (
-        ("FAILED: " + "; ".join(why) + "; " if why else "")
+        _failed(why)
         + f"sent {sent} frames at {flood_hz:g}/s (camera.fps {fps:g}); localizer handled {got}, dropped {dropped} "
         f"(health.dropped); newest-frame latency p50 {np.percentile(latencies_ms, 50) if latencies_ms else 0:.0f} ms, "
         f"p99 {p99 or 0:.0f} ms; RSS growth over the second half {growth if growth is None else round(growth, 1)} MB"
@@ -1404,9 +1409,11 @@ def run_command_burst(quick: bool) -> ScenarioResult:
     if odo_hz < 0.8 * want_hz:
         why.append(f"odometry fell to {odo_hz:.0f} Hz (configured {want_hz:g})")
     sc, recs, _ = _real_score(rec, burst_ns, end_ns)
+    if not recs or recs[0] is None or recs[0] > RELOCK_S:
+        why.append(f"tracking not regained within {RELOCK_S:g} s of the burst")
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     note = (
-        ("FAILED: " + "; ".join(why) + "; " if why else "")
+        _failed(why)
         + f"{n_burst} cmd/wheels in {burst_s:.2f} s ({n_burst / max(burst_s, 1e-9):.0f}/s); the can node received "
         f"{got} (the controller's included) and dropped {dropped} superseded (health.dropped); odometry kept "
         f"{odo_hz:.0f} Hz over the {span_s:.1f} s around the burst; recovery {_round(recs[0]) if recs else None} s"
