@@ -13,6 +13,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+
+import pytest
 
 from tileloc.runtime.config import load_config
 from tileloc.runtime.keys import RECOVERY, key
@@ -26,13 +29,47 @@ def _odometry(seq: int) -> Odometry:
     )
 
 
-def _router(sets: list[str]) -> subprocess.Popen[bytes]:
-    args = [a for s in sets for a in ("--set", s)]
-    return subprocess.Popen(
-        [sys.executable, "-m", "tileloc.runtime.cli", "router", *args],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+class Rig:
+    """A `tileloc router` process and the sessions of a test; `close()` ends them all."""
+
+    def __init__(self, sets: list[str]) -> None:
+        self.sets = sets
+        self.config = load_config(overrides=sets)
+        self.odo_key = key(self.config.robot.id, "sensors/odometry")
+        self.buses: list[ZenohBus] = []
+        self.router = self._start_router()
+
+    def _start_router(self) -> subprocess.Popen[bytes]:
+        args = [a for s in self.sets for a in ("--set", s)]
+        return subprocess.Popen(
+            [sys.executable, "-m", "tileloc.runtime.cli", "router", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+
+    def bus(self) -> ZenohBus:
+        bus = ZenohBus(open_session(self.config.zenoh, "client", 30.0))
+        self.buses.append(bus)
+        return bus
+
+    def restart_router(self, down_s: float) -> None:
+        self.router.kill()
+        self.router.wait(10)
+        time.sleep(down_s)
+        self.router = self._start_router()
+
+    def close(self) -> None:
+        for bus in self.buses:
+            bus.close()
+        self.router.terminate()
+        self.router.wait(10)
+
+
+@pytest.fixture
+def rig(zenoh_overrides) -> Iterator[Rig]:
+    r = Rig(zenoh_overrides)
+    yield r
+    r.close()
 
 
 class Received:
@@ -57,79 +94,52 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
         time.sleep(0.02)
 
 
-def test_recovering_subscriber_gets_every_odometry_sample_across_a_router_restart(zenoh_overrides) -> None:
-    config = load_config(overrides=zenoh_overrides)
-    odo_key = key(config.robot.id, "sensors/odometry")
-    router = _router(zenoh_overrides)
-    pub_bus = sub_bus = None
+def test_recovering_subscriber_gets_every_odometry_sample_across_a_router_restart(rig: Rig) -> None:
+    pub_bus, sub_bus = rig.bus(), rig.bus()
+    recovering, plain = Received(), Received()
+    sub_bus.subscribe(rig.odo_key, recovering, recover=True)
+    sub_bus.subscribe(rig.odo_key, plain)
+    sent: list[int] = []
     stop = threading.Event()
+
+    def publish() -> None:
+        seq = 0
+        while not stop.is_set():
+            pub_bus.publish(rig.odo_key, _odometry(seq))
+            sent.append(seq)
+            seq += 1
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
     try:
-        pub_bus = ZenohBus(open_session(config.zenoh, "client", 30.0))
-        sub_bus = ZenohBus(open_session(config.zenoh, "client", 30.0))
-        recovering, plain = Received(), Received()
-        sub_bus.subscribe(odo_key, recovering, recover=True)
-        sub_bus.subscribe(odo_key, plain)
-        sent: list[int] = []
-
-        def publish() -> None:
-            seq = 0
-            while not stop.is_set():
-                pub_bus.publish(odo_key, _odometry(seq))
-                sent.append(seq)
-                seq += 1
-                time.sleep(0.01)
-
-        thread = threading.Thread(target=publish, daemon=True)
-        thread.start()
         _wait(lambda: len(recovering.snapshot()) >= 50, 20, "samples before the restart")
-        router.kill()
-        router.wait(10)
-        time.sleep(1.0)
-        router = _router(zenoh_overrides)
+        rig.restart_router(down_s=1.0)
         time.sleep(3.0)
+    finally:
         stop.set()
         thread.join(5)
-        last = sent[-1]
-        _wait(lambda: (recovering.snapshot() or [-1])[-1] >= last, 20, "the recovered tail")
-        got = recovering.snapshot()
-        first = got[0]
-        assert got == list(range(first, last + 1)), "recovered samples missing or out of order"
-        # The restart did lose samples on a plain subscription: the recovery is what closed the gap.
-        lost_plain = (last - plain.snapshot()[0] + 1) - len(set(plain.snapshot()))
-        print(
-            f"router killed and restarted after 1 s: recovering subscriber "
-            f"{len(got)} samples, gap-free; plain one lost {lost_plain}"
-        )
-        assert lost_plain > 0
-    finally:
-        stop.set()
-        for bus in (pub_bus, sub_bus):
-            if bus is not None:
-                bus.close()
-        router.terminate()
-        router.wait(10)
+    last = sent[-1]
+    _wait(lambda: (recovering.snapshot() or [-1])[-1] >= last, 20, "the recovered tail")
+    got = recovering.snapshot()
+    assert got == list(range(got[0], last + 1)), "recovered samples missing or out of order"
+    # The restart did lose samples on a plain subscription: the recovery is what closed the gap.
+    lost_plain = (last - plain.snapshot()[0] + 1) - len(set(plain.snapshot()))
+    print(
+        f"router killed and restarted after 1 s: recovering subscriber "
+        f"{len(got)} samples, gap-free; plain one lost {lost_plain}"
+    )
+    assert lost_plain > 0
 
 
-def test_a_late_recovering_subscriber_gets_the_publishers_recent_history(zenoh_overrides) -> None:
-    config = load_config(overrides=zenoh_overrides)
-    odo_key = key(config.robot.id, "sensors/odometry")
-    router = _router(zenoh_overrides)
-    pub_bus = sub_bus = None
-    try:
-        pub_bus = ZenohBus(open_session(config.zenoh, "client", 30.0))
-        n = RECOVERY["sensors/odometry"].history_samples + 100
-        for seq in range(n):
-            pub_bus.publish(odo_key, _odometry(seq))
-        time.sleep(0.3)
-        sub_bus = ZenohBus(open_session(config.zenoh, "client", 30.0))
-        late = Received()
-        sub_bus.subscribe(odo_key, late, recover=True)
-        want = list(range(n - RECOVERY["sensors/odometry"].history_samples, n))
-        _wait(lambda: len(late.snapshot()) >= len(want), 20, "history")
-        assert late.snapshot() == want
-    finally:
-        for bus in (pub_bus, sub_bus):
-            if bus is not None:
-                bus.close()
-        router.terminate()
-        router.wait(10)
+def test_a_late_recovering_subscriber_gets_the_publishers_recent_history(rig: Rig) -> None:
+    pub_bus = rig.bus()
+    depth = RECOVERY["sensors/odometry"].history_samples
+    n = depth + 100
+    for seq in range(n):
+        pub_bus.publish(rig.odo_key, _odometry(seq))
+    time.sleep(0.3)
+    late = Received()
+    rig.bus().subscribe(rig.odo_key, late, recover=True)
+    _wait(lambda: len(late.snapshot()) >= depth, 20, "history")
+    assert late.snapshot() == list(range(n - depth, n))
