@@ -32,7 +32,8 @@ acceleration bound a, u(t) ∈ hull(u_a ± b, u_b ± b) ± a·(t_b − t_a)/2 on
 sample, u(t) ∈ u_a ± b ± a·(t − t_a). Both are intersected with the a-priori bounds (max speed, max
 turn rate), and spans longer than ``max_prediction_gap_s`` use the a-priori bounds alone. The
 unicycle step encloses the discretisation error by construction (see ``contractors.predict_box``);
-spans are split into sub-steps of at most ``max_substep_s`` to keep that enclosure tight.
+spans are split into sub-steps of at most ``max_substep_s`` to keep that enclosure tight (at most
+``MAX_SUBSTEPS`` of them: longer spans get longer sub-steps, still enclosing).
 
 A compass fix or an observation stamped *before* the state's time (camera latency) but within
 ``max_latency_s`` is applied as a delayed measurement: it is carried forward to the state's time with
@@ -100,6 +101,7 @@ from tileloc.contractors import (
 from tileloc.intervals import PI_HI, QUARTER_PI_LO, TWO_PI_LO, div_pos, mul, normalize_heading
 
 _INF = math.inf
+MAX_SUBSTEPS = 200  # sub-steps of one prediction (10 s at the default max_substep_s)
 _nextafter = math.nextafter
 
 Interval = tuple[float, float]
@@ -668,7 +670,9 @@ class Localizer:
             return
         p = self.params
         total_ns = t1_ns - t0_ns
-        n_sub = max(1, math.ceil(total_ns / (p.max_substep_s * 1e9)))
+        # Capped: the step encloses for any length, sub-steps only tighten it, and a span of days (a
+        # garbage stamp, a restart after a long stop) must not cost millions of them.
+        n_sub = min(max(1, math.ceil(total_ns / (p.max_substep_s * 1e9))), MAX_SUBSTEPS)
         t = t0_ns
         boxes = self._boxes
         for i in range(n_sub):

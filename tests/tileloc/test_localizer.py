@@ -322,3 +322,26 @@ def test_point_estimate_is_the_centre_of_the_most_supported_box():
     assert best.support == max(h.support for h in est.hypotheses)
     assert est.point == tuple((lo + hi) / 2 for lo, hi in best.box)
     assert math.dist(est.point[:2], (0.2, 0.3)) < 0.02
+
+
+def test_a_span_of_days_costs_a_bounded_number_of_sub_steps(monkeypatch) -> None:
+    # A garbage stamp (or a restart after a long stop) a million seconds ahead: the prediction must
+    # still enclose, and not by 2e7 sub-steps of max_substep_s.
+    import tileloc.localizer as core
+
+    calls = 0
+    real = core.predict_box
+
+    def counting(*args):
+        nonlocal calls
+        calls += 1
+        return real(*args)
+
+    monkeypatch.setattr(core, "predict_box", counting)
+    loc = Localizer.around(params(), (0.2, 0.3, 0.1), (0.05, 0.05, 0.05), stamp_ns=0)
+    status = loc.on_odometry(10**15, 0.1, 0.0, 0.01, 0.01)  # 1e6 s later
+    assert status is InputStatus.APPLIED and loc.stamp_ns == 10**15
+    assert calls <= core.MAX_SUBSTEPS * len(loc.boxes)
+    # Driving straight on at 0.1 m/s is one of the motions the set must still hold.
+    far = (0.2 + 0.1 / SIZE_M * 1e6 * math.cos(0.1), 0.3 + 0.1 / SIZE_M * 1e6 * math.sin(0.1), 0.1)
+    assert contains_truth(loc, far)
