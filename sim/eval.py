@@ -6,7 +6,7 @@ mm in the figures):
 - the truth at an estimate is interpolated (linearly; heading unwrapped) at its `stamp_ns`, the
   time its set holds: a frame that arrived after odometry had carried the state past its stamp is
   applied as a delayed measurement, and the set then holds at the later time, not at the frame's;
-  estimates outside the truth's time span are not scored;
+  estimates outside the truth's time span, or in a gap of it longer than 0.1 s, are not scored;
 - `enclosure_rate`: fraction of estimates whose union of hypothesis boxes contains the true pose,
   heading compared modulo 2π;
 - widths: the larger side of the hull in x/y (mm), the hull's heading width (deg), over the
@@ -102,9 +102,14 @@ def load_log(path: str | Path) -> Log:
 
 
 class TruthTrack:
-    """The true pose at any instant inside the recorded span (linear in x, y, unwrapped heading)."""
+    """The true pose at any instant inside the recorded span (linear in x, y, unwrapped heading).
 
-    def __init__(self, truth: list[Truth]) -> None:
+    Only between two truth samples at most `max_gap_ns` apart: across a gap in the record (the
+    recorder cut off from the router, say) the line between the samples is not the path driven.
+    """
+
+    def __init__(self, truth: list[Truth], max_gap_ns: int = 100_000_000) -> None:
+        self.max_gap_ns = max_gap_ns
         rows = sorted({t.stamp_ns: t for t in truth}.values(), key=lambda t: t.stamp_ns)
         self.t_ns = np.array([t.stamp_ns for t in rows], dtype=np.int64)
         self.x = np.array([t.x_m for t in rows])
@@ -117,7 +122,10 @@ class TruthTrack:
     def covers(self, t_ns: np.ndarray) -> np.ndarray:
         if not len(self):
             return np.zeros(len(t_ns), dtype=bool)
-        return (t_ns >= self.t_ns[0]) & (t_ns <= self.t_ns[-1])
+        inside = (t_ns >= self.t_ns[0]) & (t_ns <= self.t_ns[-1])
+        after = np.clip(np.searchsorted(self.t_ns, t_ns, side="left"), 0, len(self) - 1)
+        before = np.clip(np.searchsorted(self.t_ns, t_ns, side="right") - 1, 0, len(self) - 1)
+        return inside & (self.t_ns[after] - self.t_ns[before] <= self.max_gap_ns)
 
     def at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = (t_ns - self.t_ns[0]).astype(np.float64)

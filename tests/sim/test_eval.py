@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tileloc.runtime.messages import Compass, Estimate, Hypothesis, Odometry, Setpoint, Truth, encode
@@ -210,3 +211,12 @@ def test_an_estimate_is_scored_where_its_set_holds_not_at_its_frame() -> None:
     m = metrics(log, tracking_settle_s=0.0)
     assert m["enclosure_rate"] == 1.0 and m["rms_error_mm"] == pytest.approx(0.0, abs=1e-6)
     assert m["latency_ms_p50"] == pytest.approx(30.0)  # latency still from the frame's stamp
+
+
+def test_estimates_in_a_gap_of_the_truth_are_not_scored() -> None:
+    from tileloc.sim.eval import TruthTrack
+
+    stamps = [0, 10, 20, 2000, 2010]  # ms: a 2 s hole between 20 and 2000
+    track = TruthTrack([Truth(stamp_ns=t * 1_000_000, x_m=0.0, y_m=0.0, heading_rad=0.0) for t in stamps])
+    at = np.array([5, 20, 500, 1999, 2005, 3000], dtype=np.int64) * 1_000_000
+    assert track.covers(at).tolist() == [True, True, False, False, True, False]
