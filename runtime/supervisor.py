@@ -211,7 +211,7 @@ class Supervisor:
             session = await asyncio.to_thread(open_session, self.config.zenoh, "router")
             bus = ZenohBus(session)
             log.info("Zenoh router listening on %s", ", ".join(self.config.zenoh.router_listen))
-        elif self.watchdog_s > 0:  # liveness needs the nodes' health: join the existing router
+        else:  # join the existing router: its health (pids, restarts) and the nodes' liveness
             session = await asyncio.to_thread(open_session, self.config.zenoh, None, 30.0)
             bus = ZenohBus(session)
         if bus is not None and self.watchdog_s > 0:

@@ -44,6 +44,11 @@ def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
     else:
         zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
         zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+        # A router restart (on the robot its own service) cuts every node off until it reconnects:
+        # retry every 0.1 s at first, not Zenoh's 1 s growing to 4 s (loopback: retries are cheap).
+        zc.insert_json5(
+            "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+        )
     return zc
 
 

@@ -44,6 +44,11 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         help="png: lossless (default); jpeg: ~10x smaller, lossy; raw: no encoding cost, largest",
     )
     p.add_argument("--sensors", choices=["can", "direct"], default=None, help="override sim.sensors")
+    p.add_argument(
+        "--no-router",
+        action="store_true",
+        help="real time: connect to a running router (`tileloc router`, at zenoh.connect) instead of hosting one",
+    )
     p.add_argument("--json", action="store_true", help="print the run's metrics as one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -82,6 +87,7 @@ def _run_sim(args: argparse.Namespace) -> int:
             verbose=args.verbose,
             names=names,
             duration_s=args.duration,
+            router=not args.no_router,
             **rec_kwargs,
         )
         if rc:

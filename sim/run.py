@@ -241,8 +241,10 @@ def run_realtime(
     names: list[str] | None = None,
     startup_timeout_s: float = 60.0,
     duration_s: float | None = None,
+    router: bool = True,
 ) -> int:
-    """Every node its own process under the Supervisor (which hosts the router).
+    """Every node its own process under the Supervisor (which hosts the router, unless `router` is
+    False: then everyone, the recorder too, is a client of a router already running, as on the robot).
 
     Runs for `duration_s` from the moment every node reported health, or until Ctrl-C (None).
     """
@@ -257,7 +259,7 @@ def run_realtime(
     config = local_bus(config)
 
     async def main() -> int:
-        sup = Supervisor(config, names, verbose=verbose)
+        sup = Supervisor(config, names, router=router, verbose=verbose)
         sup_task = asyncio.create_task(sup.run())
         recorder = None
         bus = None
