@@ -1046,14 +1046,41 @@ RELOCK_S = 1.0  # after any node's crash or a link loss: back to tracking this s
 
 
 def _launch_recorded_sim(
-    rec: Path, duration_s: float, extra_sets: list[str] | None = None
+    rec: Path,
+    duration_s: float,
+    extra_sets: list[str] | None = None,
+    *,
+    private: tuple[list[str], str] | None = None,
+    extra_args: tuple[str, ...] = (),
 ) -> tuple[subprocess.Popen[str], list[str], str, Path]:
-    """A real-time `tileloc sim` on its own loopback port and robot id, recorded to `rec`."""
-    sets, rid = private_sets()
-    sets += extra_sets or []
+    """A real-time `tileloc sim` on its own loopback port and robot id (`private`, or new ones),
+    recorded to `rec`."""
+    sets, rid = private or private_sets()
+    sets = sets + (extra_sets or [])
     cmd = [sys.executable, "-m", "tileloc.runtime.cli", "sim", "--duration", str(duration_s), "--record",
-           str(rec), "--record-images-every", "0", "--json", "--quiet", *_set_args(sets)]  # fmt: skip
+           str(rec), "--record-images-every", "0", "--json", "--quiet", *extra_args, *_set_args(sets)]  # fmt: skip
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), sets, rid, rec
+
+
+def _start_router(sets: list[str]) -> subprocess.Popen[bytes]:
+    """A `tileloc router` process on the endpoint of `sets` (private_sets), as the robot runs one."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "tileloc.runtime.cli", "router", *_set_args(sets)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+
+
+def _router_listening(sets: list[str], timeout_s: float = 30.0) -> bool:
+    """The router of `sets` accepts TCP connections (its port is open)."""
+    endpoint = next(v for v in sets if v.startswith("zenoh.router_listen="))
+    port = int(endpoint.rsplit(":", 1)[1].rstrip("]"))
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def _nodes_up(w: Watcher, timeout_s: float = 120.0) -> bool:
@@ -1216,6 +1243,83 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     )  # fmt: skip
 
 
+def run_router_restart(quick: bool) -> ScenarioResult:
+    """SIGKILL the Zenoh router (on the robot its own service), start it again 1 s later.
+
+    The nodes and the recorder are clients of a `tileloc router` process (`tileloc sim --no-router`).
+    What is published while it is down is lost to plain subscriptions; the localizer's odometry
+    subscription recovers it from the CAN driver's cache, so the gap is integrated from odometry
+    (no a-priori span: the localizer's `gaps` counter must not move) and it re-locks within
+    RELOCK_S of the router's return. The recording itself has a hole there (its truth too, so
+    the estimates of the hole are not scored).
+    """
+    down_s = 1.0
+    duration_s = 14.0 if quick else 18.0
+    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
+    private = private_sets()
+    router = _start_router(private[0])
+    proc, sets, rid, rec = _launch_recorded_sim(
+        tmp / "router.mcap", duration_s, private=private, extra_args=("--no-router",)
+    )
+    why: list[str] = []
+    watcher = None
+    back_ns: list[int] = []
+    gaps_before = gaps_after = None
+    try:
+        watcher = Watcher(sets, rid)
+        w = watcher
+        if not _nodes_up(w):
+            why.append("nodes never came up")
+        else:
+            time.sleep(5.0)
+            w.sample_memory()
+            gaps_before = w.estimates[-1][1].counters.get("gaps") if w.estimates else None
+            progress(f"zenoh_router_restart: SIGKILL the router, restart it after {down_s:g} s")
+            router.kill()
+            router.wait(10)
+            time.sleep(down_s)
+            router = _start_router(sets)
+            if not _router_listening(sets):
+                why.append("the router did not come back")
+            back_ns.append(time.time_ns())
+            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
+            gaps_after = w.estimates[-1][1].counters.get("gaps") if w.estimates else None
+        loc = w.health.get("localizer")
+    finally:
+        if proc.poll() is None:
+            _stop_proc(proc)
+        _out, err = proc.communicate()
+        if watcher is not None:
+            watcher.close()
+        _stop_proc(router)
+    end_ns = time.time_ns()
+    if proc.returncode != 0:
+        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
+    if not rec.exists() or loc is None:
+        return ScenarioResult(
+            "zenoh_router_restart", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
+        )
+    sc, recs, _ = _real_score(rec, back_ns, end_ns)
+    if not recs or recs[0] is None or recs[0] > RELOCK_S:
+        why.append(f"tracking not regained within {RELOCK_S:g} s of the router's return")
+    if gaps_before is None or gaps_after != gaps_before:
+        why.append(
+            f"the localizer predicted a-priori spans across the restart (gaps {gaps_before} -> {gaps_after})"
+        )
+    n_rej, _by = rejections({"localizer": loc})
+    ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
+    note = (
+        _failed(why)
+        + f"router killed, back {down_s:g} s later; the localizer's a-priori spans (gaps) {gaps_before} before, "
+        f"{gaps_after} after: the odometry of the outage came from the driver's cache; recovery "
+        f"{_round(recs[0]) if recs else None} s; scored {sc.frames} estimates (those in the recording's hole are not)"
+    )
+    return ScenarioResult(
+        "zenoh_router_restart", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
+        n_rej, dict(w.peak_mb), True, note,
+    )  # fmt: skip
+
+
 def run_load(quick: bool) -> ScenarioResult:
     """Camera frames at 10x `camera.fps` into a real `tileloc run localizer` (robot standing still).
 
@@ -1237,8 +1341,7 @@ def run_load(quick: bool) -> ScenarioResult:
     config = load_config(overrides=sets)
     cam = SimCamera(config, np.random.default_rng(5))
     frames = [cam.render(*pose) for _ in range(16)]
-    router = subprocess.Popen([sys.executable, "-m", "tileloc.runtime.cli", "router", *_set_args(sets)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    router = _start_router(sets)
     node = None
     bus = None
     watcher = None
@@ -1429,13 +1532,14 @@ REAL: dict[str, Callable[[bool], ScenarioResult]] = {
     "fuzz_every_key": run_fuzz,
     "process_crashes": run_crashes,
     "zenoh_link_loss": run_link_loss,
+    "zenoh_router_restart": run_router_restart,
     "load_camera_10x": run_load,
     "command_burst": run_command_burst,
 }
 QUICK = (
     "camera_blackout_1s", "frozen_frame", "garbage_frames", "wheel_slip_burst", "odometry_dropout",
     "clock_step_back", "can_silence", "fuzz_every_key", "process_crashes", "zenoh_link_loss",
-    "command_burst",
+    "zenoh_router_restart", "command_burst",
 )  # fmt: skip
 
 

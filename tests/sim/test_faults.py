@@ -76,6 +76,7 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         "clock_step_back",
         "process_crashes",  # the localizer's downtime is bridged by the driver's odometry cache
         "zenoh_link_loss",
+        "zenoh_router_restart",  # the odometry of the outage comes from the driver's cache
     ):
         assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
     # Faults that lose odometry: the frames alone keep the tile, so they must re-lock too.
