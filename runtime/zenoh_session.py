@@ -45,9 +45,11 @@ def zenoh_config(cfg: ZenohConfig, mode: str | None = None) -> zenoh.Config:
         zc.insert_json5("connect/endpoints", json.dumps(cfg.connect))
         zc.insert_json5("listen/endpoints", json.dumps(cfg.listen))
         # A router restart (on the robot its own service) cuts every node off until it reconnects:
-        # retry every 0.1 s at first, not Zenoh's 1 s growing to 4 s (loopback: retries are cheap).
+        # retry every 0.1 s at first and never less often than every 0.5 s, not Zenoh's 1 s growing
+        # to 4 s (loopback: retries are cheap).
         zc.insert_json5(
-            "connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2})
+            "connect/retry",
+            json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}),
         )
     return zc
 
@@ -123,9 +125,7 @@ class ZenohBus:
         payload, encoding = encode(msg)
         self.put(key, payload, encoding)
 
-    def subscribe(
-        self, key_expr: str, callback: Callable[[str, bytes], None], recover: bool = False
-    ) -> None:
+    def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None], recover: bool = False) -> None:
         """`callback(key, payload)` runs on a Zenoh thread: bridge it, do no work there.
 
         recover=True on a key with a `keys.RECOVERY` entry: missed samples are fetched and delivered

@@ -1015,14 +1015,23 @@ def _stop_proc(proc: subprocess.Popen[Any], timeout_s: float = 30.0) -> None:
             proc.wait()
 
 
+def _first_estimate_after(log: ev.Log, t_ns: int, margin_ns: int = 50_000_000) -> int:
+    """Log time of the first estimate recorded `margin_ns` after `t_ns` (what was in flight at
+    `t_ns` arrives within it), or `t_ns` if none came."""
+    later = [t for t in log.estimate_log_ns if t > t_ns + margin_ns]
+    return min(later) if later else t_ns
+
+
 def _failed(why: list[str]) -> str:
     """The note's opening when a real-process scenario failed a check: what failed, first."""
     return "FAILED: " + "; ".join(why) + "; " if why else ""
 
 
-def _real_score(rec: Path, events_ns: list[int], end_ns: int) -> tuple[Score, list[float | None], ev.Log]:
+def _real_score(
+    rec: Path, events_ns: list[int], end_ns: int, log: ev.Log | None = None
+) -> tuple[Score, list[float | None], ev.Log]:
     """Score a recorded real-time run; recovery after each event (a crash, a stall), in wall time."""
-    log = ev.load_log(rec)
+    log = log if log is not None else ev.load_log(rec)
     sc = score(log, events_ns[0] if events_ns else None, events_ns[0] if events_ns else None, end_ns)
     recs: list[float | None] = []
     for i, t in enumerate(events_ns):
@@ -1152,20 +1161,26 @@ def run_crashes(quick: bool) -> ScenarioResult:
             True,
             "; ".join(why),
         )
-    sc, recs, _ = _real_score(rec, [t for _, t in kills], end_ns)
+    log = ev.load_log(rec)
+    # Recovery counts from the victim's return: the localizer is back with its first estimate (its
+    # restart, 1 s of backoff plus the interpreter's start, is the supervisor's figure, not the
+    # method's); can and controller never stop the estimates, so from the kill.
+    back_ns = [_first_estimate_after(log, t) if v == "localizer" else t for v, t in kills]
+    sc, recs, _ = _real_score(rec, back_ns, end_ns, log)
     for (victim, _), r in zip(kills, recs, strict=True):
         # The localizer's downtime is bridged by the driver's odometry cache, the driver's by the frames.
         if r is None or r > RELOCK_S:
-            why.append(f"tracking not regained within {RELOCK_S:g} s of the {victim} crash")
+            why.append(f"tracking not regained within {RELOCK_S:g} s of the {victim}'s return")
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     rec_text = ", ".join(
-        f"{v}: {r if r is None else round(r, 2)} s" for (v, _), r in zip(kills, recs, strict=True)
+        f"{v}: back after {(b - t) / NS:.2f} s, tracking {r if r is None else round(r, 2)} s later"
+        for (v, t), b, r in zip(kills, back_ns, recs, strict=True)
     )
     note = (
         _failed(why)
         + f"SIGKILL {', '.join(victims)} {spacing_s:g} s apart during a real-time run; restarts {restarts}; "
         f"localizer resumed {resumed}x from its state file, the odometry of its downtime recovered from "
-        f"the driver's cache; recovery to tracking after each kill: {rec_text}; "
+        f"the driver's cache; after each kill: {rec_text}; "
         f"excluded {sc.excluded}/{sc.frames}, silently wrong {sc.silently_wrong}"
     )
     can_killed = any(v == "can" for v, _ in kills)
@@ -1250,7 +1265,8 @@ def run_router_restart(quick: bool) -> ScenarioResult:
     What is published while it is down is lost to plain subscriptions; the localizer's odometry
     subscription recovers it from the CAN driver's cache, so the gap is integrated from odometry
     (no a-priori span: the localizer's `gaps` counter must not move) and it re-locks within
-    RELOCK_S of the router's return. The recording itself has a hole there (its truth too, so
+    RELOCK_S of the link's return (the first estimate recorded again; the clients' reconnect time
+    after the router listens is reported beside it). The recording itself has a hole there (its truth too, so
     the estimates of the hole are not scored).
     """
     down_s = 1.0
@@ -1299,9 +1315,14 @@ def run_router_restart(quick: bool) -> ScenarioResult:
         return ScenarioResult(
             "zenoh_router_restart", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
         )
-    sc, recs, _ = _real_score(rec, back_ns, end_ns)
+    log = ev.load_log(rec)
+    # The clients (nodes, recorder) reconnect after the router's return: counted apart, as the
+    # link's figure; the method's recovery counts from the first estimate recorded again.
+    relinked_ns = [_first_estimate_after(log, t, 0) for t in back_ns]
+    sc, recs, _ = _real_score(rec, relinked_ns, end_ns, log)
+    reconnect_s = (relinked_ns[0] - back_ns[0]) / NS if back_ns else None
     if not recs or recs[0] is None or recs[0] > RELOCK_S:
-        why.append(f"tracking not regained within {RELOCK_S:g} s of the router's return")
+        why.append(f"tracking not regained within {RELOCK_S:g} s of the link's return")
     if gaps_before is None or gaps_after != gaps_before:
         why.append(
             f"the localizer predicted a-priori spans across the restart (gaps {gaps_before} -> {gaps_after})"
@@ -1311,8 +1332,9 @@ def run_router_restart(quick: bool) -> ScenarioResult:
     note = (
         _failed(why)
         + f"router killed, back {down_s:g} s later; the localizer's a-priori spans (gaps) {gaps_before} before, "
-        f"{gaps_after} after: the odometry of the outage came from the driver's cache; recovery "
-        f"{_round(recs[0]) if recs else None} s; scored {sc.frames} estimates (those in the recording's hole are not)"
+        f"{gaps_after} after: the odometry of the outage came from the driver's cache; estimates recorded again "
+        f"{_round(reconnect_s)} s after the router listened (reconnects), tracking {_round(recs[0]) if recs else None} s "
+        f"after that; scored {sc.frames} estimates (those in the recording's hole are not)"
     )
     return ScenarioResult(
         "zenoh_router_restart", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
