@@ -1099,74 +1099,122 @@ def _nodes_up(w: Watcher, timeout_s: float = 120.0) -> bool:
     )
 
 
+@dataclass
+class RealRun:
+    """One recorded real-time `tileloc sim` with a fault done to it (`_real_run`)."""
+
+    proc: subprocess.Popen[str]
+    sets: list[str]
+    rid: str
+    rec: Path
+    tmp: Path
+    watcher: Watcher | None = None
+    why: list[str] = field(default_factory=list)
+    end_ns: int = 0
+
+    @property
+    def w(self) -> Watcher:
+        assert self.watcher is not None
+        return self.watcher
+
+    def health(self, node: str) -> Health:
+        return self.w.health.get(node, Health(stamp_ns=0, node=""))
+
+    def failed(self, name: str) -> ScenarioResult | None:
+        """The result when there is nothing to score (no recording, no health), else None."""
+        if self.rec.exists() and self.watcher is not None and "localizer" in self.watcher.health:
+            return None
+        return ScenarioResult(
+            name, False, None, None, None, 0, dict(self.watcher.peak_mb) if self.watcher else None, True,
+            "; ".join(self.why) or "no data",
+        )  # fmt: skip
+
+
+def _real_run(
+    name: str,
+    duration_s: float,
+    fault: Callable[[RealRun], None],
+    *,
+    extra_sets: Callable[[Path], list[str]] | None = None,
+    private: tuple[list[str], str] | None = None,
+    extra_args: tuple[str, ...] = (),
+    cleanup: Callable[[], None] | None = None,
+) -> RealRun:
+    """Launch a recorded real-time sim, wait for every node, do `fault(run)`, wait for the end.
+
+    The one place that starts, watches and always stops the processes of a real-process scenario;
+    `extra_sets(tmp)` adds overrides that need the run's temporary folder, `cleanup` ends whatever
+    the fault started (a router).
+    """
+    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
+    proc, sets, rid, rec = _launch_recorded_sim(
+        tmp / f"{name}.mcap", duration_s, extra_sets(tmp) if extra_sets else None, private=private,
+        extra_args=extra_args,
+    )  # fmt: skip
+    run = RealRun(proc, sets, rid, rec, tmp)
+    try:
+        run.watcher = Watcher(sets, rid)
+        if not _nodes_up(run.watcher):
+            run.why.append("nodes never came up")
+        else:
+            fault(run)
+            _wait(lambda: proc.poll() is not None, duration_s + 90, run.watcher)
+    finally:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGCONT)  # a fault may have left it stopped
+            _stop_proc(proc)
+        _out, err = proc.communicate()
+        if run.watcher is not None:
+            run.watcher.close()
+        if cleanup is not None:
+            cleanup()
+    run.end_ns = time.time_ns()
+    if proc.returncode != 0:
+        run.why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
+    return run
+
+
 def run_crashes(quick: bool) -> ScenarioResult:
     """SIGKILL each robot node in turn during a real-time `tileloc sim`; the supervisor restarts it."""
     victims = ["localizer"] if quick else ["can", "localizer", "controller"]
     spacing_s = 9.0
-    duration_s = 5.0 + spacing_s * len(victims)
-    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
-    state = [f"localizer.state_file={tmp / 'localizer.json'}", "localizer.state_period_s=0.2"]
-    proc, sets, rid, rec = _launch_recorded_sim(tmp / "crash.mcap", duration_s, state)
-    watcher = None
     kills: list[tuple[str, int]] = []
-    why: list[str] = []
-    try:
-        watcher = Watcher(sets, rid)
-        w = watcher
-        if not _nodes_up(w):
-            why.append("nodes never came up")
-        else:
-            t_start = time.monotonic()
-            for i, victim in enumerate(victims):
-                _wait(lambda i=i: time.monotonic() - t_start >= 4.0 + i * spacing_s, 60, w)
-                pid = w.pids.get(victim)
-                if pid is None:
-                    why.append(f"no pid for {victim}")
-                    continue
-                w.sample_memory()
-                progress(f"process_crashes: SIGKILL {victim} (pid {pid})")
-                os.kill(pid, signal.SIGKILL)
-                kills.append((victim, time.time_ns()))
-            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
-        restarts = {
-            k[9:]: v
-            for k, v in (w.health.get("supervisor", Health(stamp_ns=0, node="")).detail.items())
-            if k.startswith("restarts.")
-        }
-        resumed = int(w.health.get("localizer", Health(stamp_ns=0, node="")).detail.get("resumed", 0) or 0)
-    finally:
-        if proc.poll() is None:
-            _stop_proc(proc)
-        out, err = proc.communicate()
-        if watcher is not None:
-            watcher.close()
-    end_ns = time.time_ns()
+
+    def fault(run: RealRun) -> None:
+        w = run.w
+        t_start = time.monotonic()
+        for i, victim in enumerate(victims):
+            _wait(lambda i=i: time.monotonic() - t_start >= 4.0 + i * spacing_s, 60, w)
+            pid = w.pids.get(victim)
+            if pid is None:
+                run.why.append(f"no pid for {victim}")
+                continue
+            w.sample_memory()
+            progress(f"process_crashes: SIGKILL {victim} (pid {pid})")
+            os.kill(pid, signal.SIGKILL)
+            kills.append((victim, time.time_ns()))
+
+    run = _real_run(
+        "crash", 5.0 + spacing_s * len(victims), fault,
+        extra_sets=lambda tmp: [f"localizer.state_file={tmp / 'localizer.json'}", "localizer.state_period_s=0.2"],
+    )  # fmt: skip
+    why = run.why
+    restarts = {k[9:]: v for k, v in run.health("supervisor").detail.items() if k.startswith("restarts.")}
+    resumed = int(run.health("localizer").detail.get("resumed", 0) or 0)
     for victim, _ in kills:
         if int(restarts.get(victim, 0) or 0) < 1:
             why.append(f"{victim} not restarted")
     if "localizer" in victims and resumed < 1:
         why.append("localizer did not resume from its state file")
-    if proc.returncode != 0:
-        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
-    if not rec.exists():
-        why.append("no recording")
-        return ScenarioResult(
-            "process_crashes",
-            False,
-            None,
-            None,
-            None,
-            0,
-            watcher.peak_mb if watcher else None,
-            True,
-            "; ".join(why),
-        )
-    log = ev.load_log(rec)
+    if (failed := run.failed("process_crashes")) is not None:
+        return failed
+    log = ev.load_log(run.rec)
     # Recovery counts from the victim's return: the localizer is back with its first estimate (its
     # restart, 1 s of backoff plus the interpreter's start, is the supervisor's figure, not the
     # method's); can and controller never stop the estimates, so from the kill.
     back_ns = [_first_estimate_after(log, t) if v == "localizer" else t for v, t in kills]
-    sc, recs, _ = _real_score(rec, back_ns, end_ns, log)
+    sc, recs, _ = _real_score(run.rec, back_ns, run.end_ns, log)
     for (victim, _), r in zip(kills, recs, strict=True):
         # The localizer's downtime is bridged by the driver's odometry cache, the driver's by the frames.
         if r is None or r > RELOCK_S:
@@ -1186,7 +1234,7 @@ def run_crashes(quick: bool) -> ScenarioResult:
     can_killed = any(v == "can" for v, _ in kills)
     return ScenarioResult(
         "process_crashes", ok, sc.enclosure_rate, _round(sc.max_time_lost_s),
-        _round(None if None in recs or not recs else max(recs)), 0, dict(watcher.peak_mb) if watcher else None,
+        _round(None if None in recs or not recs else max(recs)), 0, dict(run.w.peak_mb),
         True, note + ("; " + CAN_CRASH_NOTE if can_killed else ""),
     )  # fmt: skip
 
@@ -1200,42 +1248,23 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     RELOCK_S of the link's return.
     """
     stall_s = 3.0
-    duration_s = 14.0 if quick else 18.0
-    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
-    proc, sets, rid, rec = _launch_recorded_sim(tmp / "link.mcap", duration_s)
-    why: list[str] = []
-    watcher = None
     stall_ns: list[int] = []
-    try:
-        watcher = Watcher(sets, rid)
-        w = watcher
-        if not _nodes_up(w):
-            why.append("nodes never came up")
-        else:
-            time.sleep(5.0)
-            w.sample_memory()
-            progress(f"zenoh_link_loss: SIGSTOP the router process for {stall_s:g} s")
-            os.kill(proc.pid, signal.SIGSTOP)
-            time.sleep(stall_s)
-            os.kill(proc.pid, signal.SIGCONT)
-            stall_ns.append(time.time_ns())
-            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
-        loc = w.health.get("localizer")
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGCONT)
-            _stop_proc(proc)
-        _out, err = proc.communicate()
-        if watcher is not None:
-            watcher.close()
-    end_ns = time.time_ns()
-    if proc.returncode != 0:
-        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
-    if not rec.exists() or loc is None:
-        return ScenarioResult(
-            "zenoh_link_loss", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
-        )
-    sc, recs, log = _real_score(rec, stall_ns, end_ns)
+
+    def fault(run: RealRun) -> None:
+        time.sleep(5.0)
+        run.w.sample_memory()
+        progress(f"zenoh_link_loss: SIGSTOP the router process for {stall_s:g} s")
+        os.kill(run.proc.pid, signal.SIGSTOP)
+        time.sleep(stall_s)
+        os.kill(run.proc.pid, signal.SIGCONT)
+        stall_ns.append(time.time_ns())
+
+    run = _real_run("link", 14.0 if quick else 18.0, fault)
+    why = run.why
+    if (failed := run.failed("zenoh_link_loss")) is not None:
+        return failed
+    loc = run.health("localizer")
+    sc, recs, log = _real_score(run.rec, stall_ns, run.end_ns)
     stamps = [e.stamp_ns for e in log.estimates]
     backwards = sum(1 for a, b in zip(stamps, stamps[1:], strict=False) if b < a)
     if backwards:
@@ -1243,7 +1272,7 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     if not recs or recs[0] is None or recs[0] > RELOCK_S:
         why.append(f"tracking not regained within {RELOCK_S:g} s of the link's return")
     counters = {k: v for k, v in loc.detail.items() if k.endswith(("_stale", "out_of_order", "_invalid"))}
-    n_rej, by = rejections({"localizer": loc})
+    n_rej, _by = rejections({"localizer": loc})
     dropped = dict(loc.dropped)
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     note = (
@@ -1254,7 +1283,7 @@ def run_link_loss(quick: bool) -> ScenarioResult:
     )
     return ScenarioResult(
         "zenoh_link_loss", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
-        n_rej, dict(w.peak_mb), True, note,
+        n_rej, dict(run.w.peak_mb), True, note,
     )  # fmt: skip
 
 
@@ -1266,79 +1295,66 @@ def run_router_restart(quick: bool) -> ScenarioResult:
     subscription recovers it from the CAN driver's cache, so the gap is integrated from odometry
     (no a-priori span: the localizer's `gaps` counter must not move) and it re-locks within
     RELOCK_S of the link's return (the first estimate recorded again; the clients' reconnect time
-    after the router listens is reported beside it). The recording itself has a hole there (its truth too, so
-    the estimates of the hole are not scored).
+    after the router listens is reported beside it).
     """
     down_s = 1.0
-    duration_s = 14.0 if quick else 18.0
-    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
     private = private_sets()
-    router = _start_router(private[0])
-    proc, sets, rid, rec = _launch_recorded_sim(
-        tmp / "router.mcap", duration_s, private=private, extra_args=("--no-router",)
-    )
-    why: list[str] = []
-    watcher = None
+    routers = [_start_router(private[0])]
     back_ns: list[int] = []
-    gaps_before = gaps_after = None
-    try:
-        watcher = Watcher(sets, rid)
-        w = watcher
-        if not _nodes_up(w):
-            why.append("nodes never came up")
-        else:
-            time.sleep(5.0)
-            w.sample_memory()
-            gaps_before = w.estimates[-1][1].counters.get("gaps") if w.estimates else None
-            progress(f"zenoh_router_restart: SIGKILL the router, restart it after {down_s:g} s")
-            router.kill()
-            router.wait(10)
-            time.sleep(down_s)
-            router = _start_router(sets)
-            if not _router_listening(sets):
-                why.append("the router did not come back")
-            back_ns.append(time.time_ns())
-            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
-            gaps_after = w.estimates[-1][1].counters.get("gaps") if w.estimates else None
-        loc = w.health.get("localizer")
-    finally:
-        if proc.poll() is None:
-            _stop_proc(proc)
-        _out, err = proc.communicate()
-        if watcher is not None:
-            watcher.close()
-        _stop_proc(router)
-    end_ns = time.time_ns()
-    if proc.returncode != 0:
-        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
-    if not rec.exists() or loc is None:
-        return ScenarioResult(
-            "zenoh_router_restart", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
-        )
-    log = ev.load_log(rec)
+    gaps_before: list[int | None] = []
+
+    def fault(run: RealRun) -> None:
+        time.sleep(5.0)
+        run.w.sample_memory()
+        gaps_before.append(run.w.estimates[-1][1].counters.get("gaps") if run.w.estimates else None)
+        progress(f"zenoh_router_restart: SIGKILL the router, restart it after {down_s:g} s")
+        routers[-1].kill()
+        routers[-1].wait(10)
+        time.sleep(down_s)
+        routers.append(_start_router(run.sets))
+        if not _router_listening(run.sets):
+            run.why.append("the router did not come back")
+        back_ns.append(time.time_ns())
+
+    def cleanup() -> None:
+        for r in routers:
+            _stop_proc(r)
+
+    run = _real_run(
+        "router",
+        14.0 if quick else 18.0,
+        fault,
+        private=private,
+        extra_args=("--no-router",),
+        cleanup=cleanup,
+    )
+    why = run.why
+    if (failed := run.failed("zenoh_router_restart")) is not None:
+        return failed
+    before = gaps_before[0] if gaps_before else None
+    after = run.w.estimates[-1][1].counters.get("gaps") if run.w.estimates else None
+    log = ev.load_log(run.rec)
     # The clients (nodes, recorder) reconnect after the router's return: counted apart, as the
     # link's figure; the method's recovery counts from the first estimate recorded again.
     relinked_ns = [_first_estimate_after(log, t, 0) for t in back_ns]
-    sc, recs, _ = _real_score(rec, relinked_ns, end_ns, log)
+    sc, recs, _ = _real_score(run.rec, relinked_ns, run.end_ns, log)
     reconnect_s = (relinked_ns[0] - back_ns[0]) / NS if back_ns else None
     if not recs or recs[0] is None or recs[0] > RELOCK_S:
         why.append(f"tracking not regained within {RELOCK_S:g} s of the link's return")
-    if gaps_before is None or gaps_after != gaps_before:
-        why.append(
-            f"the localizer predicted a-priori spans across the restart (gaps {gaps_before} -> {gaps_after})"
-        )
-    n_rej, _by = rejections({"localizer": loc})
+    if before is None or after != before:
+        why.append(f"the localizer predicted a-priori spans across the restart (gaps {before} -> {after})")
+    n_rej, _by = rejections({"localizer": run.health("localizer")})
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
     note = (
         _failed(why)
-        + f"router killed, back {down_s:g} s later; the localizer's a-priori spans (gaps) {gaps_before} before, "
-        f"{gaps_after} after: the odometry of the outage came from the driver's cache; estimates recorded again "
+        + f"router killed, back {down_s:g} s later; the localizer's a-priori spans (gaps) {before} before, "
+        f"{after} after: the odometry of the outage came from the driver's cache; estimates recorded again "
         f"{_round(reconnect_s)} s after the router listened (reconnects), tracking {_round(recs[0]) if recs else None} s "
         f"after that; scored {sc.frames} estimates (those in the recording's hole are not)"
     )
     return ScenarioResult(
         "zenoh_router_restart", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
-        n_rej, dict(w.peak_mb), True, note,
+        n_rej, dict(run.w.peak_mb), True, note,
     )  # fmt: skip
 
 
@@ -1470,61 +1486,46 @@ def run_command_burst(quick: bool) -> ScenarioResult:
     from tileloc.runtime.keys import key
 
     n_burst = 5_000 if quick else 20_000
-    duration_s = 14.0
-    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
-    proc, sets, rid, rec = _launch_recorded_sim(tmp / "burst.mcap", duration_s)
-    why: list[str] = []
-    watcher = None
     burst_ns: list[int] = []
-    before: Health | None = None
-    after: Health | None = None
-    burst_s = 0.0
-    try:
-        watcher = Watcher(sets, rid)
-        w = watcher
-        if not _nodes_up(w):
-            why.append("nodes never came up")
-        else:
-            time.sleep(4.0)
-            w.sample_memory()
-            before = w.health.get("can")
-            progress(f"command_burst: {n_burst} cmd/wheels as fast as they go")
-            cmd_key = key(rid, "cmd/wheels")
-            t0 = time.monotonic()
-            burst_ns.append(time.time_ns())
-            for i in range(n_burst):
-                w.bus.publish(
-                    cmd_key, WheelCommand(stamp_ns=time.time_ns(), seq=i + 1, left_m_s=0.02, right_m_s=0.02)
-                )
-                if i % 1000 == 0:
-                    w.sample_memory()
-            burst_s = time.monotonic() - t0
-            time.sleep(2.5)  # two health reports after the burst
-            after = w.health.get("can")
-            _wait(lambda: proc.poll() is not None, duration_s + 90, w)
-        restarts = int(
-            w.health.get("supervisor", Health(stamp_ns=0, node="")).detail.get("restarts.can", 0) or 0
+    seen: dict[str, Any] = {}
+
+    def fault(run: RealRun) -> None:
+        w = run.w
+        time.sleep(4.0)
+        w.sample_memory()
+        seen["before"] = w.health.get("can")
+        progress(f"command_burst: {n_burst} cmd/wheels as fast as they go")
+        cmd_key = key(run.rid, "cmd/wheels")
+        t0 = time.monotonic()
+        burst_ns.append(time.time_ns())
+        for i in range(n_burst):
+            w.bus.publish(
+                cmd_key, WheelCommand(stamp_ns=time.time_ns(), seq=i + 1, left_m_s=0.02, right_m_s=0.02)
+            )
+            if i % 1000 == 0:
+                w.sample_memory()
+        seen["burst_s"] = time.monotonic() - t0
+        time.sleep(2.5)  # two health reports after the burst
+        seen["after"] = w.health.get("can")
+
+    run = _real_run("burst", 14.0, fault)
+    why = run.why
+    before, after = seen.get("before"), seen.get("after")
+    if before is None or after is None:
+        why.append("no health from the can node around the burst")
+    if (failed := run.failed("command_burst")) is not None or before is None or after is None:
+        return failed or ScenarioResult(
+            "command_burst", False, None, None, None, 0, None, True, "; ".join(why)
         )
-    finally:
-        if proc.poll() is None:
-            _stop_proc(proc)
-        _out, err = proc.communicate()
-        if watcher is not None:
-            watcher.close()
-    end_ns = time.time_ns()
-    if proc.returncode != 0:
-        why.append(f"tileloc sim exited {proc.returncode}: {err[-300:]}")
-    if before is None or after is None or not rec.exists():
-        return ScenarioResult(
-            "command_burst", False, None, None, None, 0, None, True, "; ".join(why) or "no data"
-        )
+    restarts = int(run.health("supervisor").detail.get("restarts.can", 0) or 0)
+    burst_s = seen["burst_s"]
     span_s = (after.stamp_ns - before.stamp_ns) / 1e9
     got = after.received.get("cmd/wheels", 0) - before.received.get("cmd/wheels", 0)
     dropped = after.dropped.get("cmd/wheels", 0) - before.dropped.get("cmd/wheels", 0)
     odo_hz = (
         after.published.get("sensors/odometry", 0) - before.published.get("sensors/odometry", 0)
     ) / span_s
-    want_hz = watcher.config.odometry.rate_hz if watcher else 0.0
+    want_hz = run.w.config.odometry.rate_hz
     if restarts:
         why.append(f"the can node was restarted {restarts}x")
     if got + dropped < 0.9 * n_burst:
@@ -1533,7 +1534,7 @@ def run_command_burst(quick: bool) -> ScenarioResult:
         why.append("no command superseded in the burst")
     if odo_hz < 0.8 * want_hz:
         why.append(f"odometry fell to {odo_hz:.0f} Hz (configured {want_hz:g})")
-    sc, recs, _ = _real_score(rec, burst_ns, end_ns)
+    sc, recs, _ = _real_score(run.rec, burst_ns, run.end_ns)
     if not recs or recs[0] is None or recs[0] > RELOCK_S:
         why.append(f"tracking not regained within {RELOCK_S:g} s of the burst")
     ok = not why and sc.enclosure_rate == 1.0 and not sc.silently_wrong
@@ -1545,7 +1546,7 @@ def run_command_burst(quick: bool) -> ScenarioResult:
     )
     return ScenarioResult(
         "command_burst", ok, sc.enclosure_rate, _round(sc.max_time_lost_s), _round(recs[0] if recs else None),
-        int(dropped), dict(watcher.peak_mb) if watcher else None, True, note,
+        int(dropped), dict(run.w.peak_mb), True, note,
     )  # fmt: skip
 
 
