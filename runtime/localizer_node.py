@@ -37,6 +37,7 @@ GYRO_FRESH_NS = 100_000_000  # a compass turn rate this close to an odometry sta
 IMAGE_HOLD_S = 0.1  # a held frame waits this long for odometry to arrive at all (node time)
 IMAGE_HOLD_MAX_S = 0.5  # and never longer than this, odometry or not
 STALL_PERIODS = 5  # odometry silent this many of its periods (node time): a backlog may be on its way
+HISTORY_WAIT_S = 2.0  # resumed: how long measurements wait for the driver's odometry history
 
 
 def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
@@ -144,6 +145,7 @@ class LocalizerNode(Node):
         self._history_floor_ns: int | None = self._last_odometry_ns  # fresh start: set in start()
         self._odometry_absent = False  # a hold ran out without odometry: nothing waits any more
         self._odometry_rx_ns = 0  # node time the last odometry sample arrived
+        self._awaiting_history = self._resumed  # until the first sample after the saved state
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
         self._timing = FrameTiming()
 
@@ -247,6 +249,7 @@ class LocalizerNode(Node):
                 self.ctx.count("odometry_before_start")
                 return
             self._history_floor_ns = None
+        self._awaiting_history = False
         odo = self.config.odometry
         speed_bound = msg.speed_bound_m_s or odo.bound_abs_m_s + odo.bound_rel * abs(msg.speed_m_s)
         turn_bound = (
@@ -332,6 +335,11 @@ class LocalizerNode(Node):
         """Held for IMAGE_HOLD_S with no odometry arriving meanwhile (while a backlog is being worked
         through, odometry keeps arriving and the measurement keeps waiting for it)."""
         now, hold_ns = self.ctx.now_ns(), IMAGE_HOLD_S * 1e9
+        if self._awaiting_history:
+            # Resumed and no odometry yet: the history of the downtime is a query to the driver's
+            # cache, slower than the next frame on a busy machine. Taking the frame first would
+            # predict the whole downtime with the a-priori bounds, for good (a CI run stayed lost).
+            return now - held_at_ns >= HISTORY_WAIT_S * 1e9
         if now - held_at_ns >= IMAGE_HOLD_MAX_S * 1e9:
             return True  # odometry flows but never reaches the frame: do not starve the camera
         return now - held_at_ns >= hold_ns and now - self._odometry_rx_ns >= hold_ns

@@ -1022,6 +1022,11 @@ def _first_estimate_after(log: ev.Log, t_ns: int, margin_ns: int = 50_000_000) -
     return min(later) if later else t_ns
 
 
+def _detail(h: Health, *names: str) -> str:
+    """A few of a node's health counters, for a note (what the node did about the fault)."""
+    return ", ".join(f"{n} {h.detail.get(n, 0)}" for n in names)
+
+
 def _failed(why: list[str]) -> str:
     """The note's opening when a real-process scenario failed a check: what failed, first."""
     return "FAILED: " + "; ".join(why) + "; " if why else ""
@@ -1228,7 +1233,8 @@ def run_crashes(quick: bool) -> ScenarioResult:
         _failed(why)
         + f"SIGKILL {', '.join(victims)} {spacing_s:g} s apart during a real-time run; restarts {restarts}; "
         f"localizer resumed {resumed}x from its state file, the odometry of its downtime recovered from "
-        f"the driver's cache; after each kill: {rec_text}; "
+        f"the driver's cache (localizer {_detail(run.health('localizer'), 'image_held', 'odometry_before_start')}); "
+        f"after each kill: {rec_text}; "
         f"excluded {sc.excluded}/{sc.frames}, silently wrong {sc.silently_wrong}"
     )
     can_killed = any(v == "can" for v, _ in kills)

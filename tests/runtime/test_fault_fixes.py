@@ -230,3 +230,34 @@ def test_a_resumed_localizer_integrates_the_recovered_odometry_of_its_downtime(t
     assert not host2.node._held and loc.stamp_ns == 4 * NS
     for (lo, hi), (ref_lo, ref_hi) in zip(loc.boxes[0][:2], ref.node.loc.boxes[0][:2], strict=True):
         assert hi - lo <= (ref_hi - ref_lo) * (1 + 1e-6)
+
+
+def test_a_resumed_localizer_waits_for_the_history_longer_than_a_plain_hold(tmp_path) -> None:
+    # The history is a query to the driver's cache: on a busy machine it comes after the next frame
+    # and after IMAGE_HOLD_S. The frame waits for it (up to HISTORY_WAIT_S), then is bracketed.
+    from tileloc.runtime.localizer_node import HISTORY_WAIT_S, IMAGE_HOLD_MAX_S
+
+    sets = {"localizer.state_file": str(tmp_path / "loc.json"), "localizer.state_period_s": "0.1"}
+    samples = [_odo(k * NS // 50) for k in range(1, 201)]
+    ls, _host = _rig(**sets)
+    for s in samples[:100]:
+        ls.run_for(0.02)
+        _send(ls, "sensors/odometry", s)
+    crashed = (tmp_path / "loc.json").read_text()  # as the crash left it, for the second restart
+    ls2, host2 = _rig(**sets)
+    ls2.run_for(4.0)
+    loc = host2.node.loc
+    gaps = loc.counters.gaps
+    _send(ls2, "camera/image", _frame(ls2.now_ns, 7))
+    ls2.run_for(IMAGE_HOLD_MAX_S + 0.3)  # longer than any hold of a running localizer
+    assert host2.node._held, "the frame was taken before the history came"
+    for s in samples:
+        _send(ls2, "sensors/odometry", s)
+    assert not host2.node._held and loc.counters.gaps == gaps
+
+    (tmp_path / "loc.json").write_text(crashed)
+    ls3, host3 = _rig(**sets)  # no history at all: after HISTORY_WAIT_S the frame is taken anyway
+    ls3.run_for(4.0)
+    _send(ls3, "camera/image", _frame(ls3.now_ns, 8))
+    ls3.run_for(HISTORY_WAIT_S + 0.2)
+    assert not host3.node._held and host3.node._odometry_absent
