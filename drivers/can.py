@@ -134,6 +134,8 @@ class CanNode(Node):
         self._last_odom_ns: int | None = None
         # Compass state: (value, received at ns).
         self._yaw_rate: tuple[float, int] | None = None
+        self._drain_ns: int | None = None  # node time of the previous drain
+        self._late_s = 0.0  # how much later than its period the current drain came
         self._yaw_acc: tuple[float, int] | None = None
         self._heading_valid: tuple[bool, int] | None = None
         self._last_compass_ns: int | None = None
@@ -207,6 +209,12 @@ class CanNode(Node):
             if self.bus is None:
                 self._update_health(now)
                 return
+        # How much later than its period this drain comes: an SBG frame it finds was sent up to that
+        # much before the usual age `compass.latency_s` allows for (a tick held up by a flood of
+        # commands or the scheduler); `_on_euler` widens the heading's accuracy by the turn over it.
+        period_ns = 1e9 / self.tick_hz
+        self._late_s = 0.0 if self._drain_ns is None else max(0.0, (now - self._drain_ns - period_ns) / 1e9)
+        self._drain_ns = now
         self._drain(now)
         self._expire(now)
         if (
@@ -467,6 +475,9 @@ class CanNode(Node):
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)
+        if rate is not None and self._late_s > 0.0:
+            accuracy += abs(rate) * self._late_s
+            self.ctx.count("compass_late_widened")
         self._last_compass_ns = now
         self.ctx.publish(
             "sensors/compass",

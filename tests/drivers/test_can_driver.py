@@ -347,3 +347,19 @@ def test_udp_multicast_is_refused() -> None:
         assert r.detail("open_errors") == 0  # not even tried
     finally:
         r.close()
+
+
+def test_a_late_drain_widens_the_heading_by_the_turn_it_may_hide(rig: Rig) -> None:
+    # A tick held up (a flood of commands, the scheduler) finds SBG frames older than compass.latency_s
+    # allows for; while turning at 0.5 rad/s, 40 ms late is 20 mrad more heading uncertainty.
+    sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
+    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", ROLL=0, PITCH=0, YAW=0.5)
+    rig.tick()
+    on_time = rig.published("sensors/compass")[-1].accuracy_rad
+    assert on_time == pytest.approx(0.02)  # ticks at their period: nothing added
+    sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
+    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", ROLL=0, PITCH=0, YAW=0.5)
+    rig.tick(dt_ms=45.0)  # 40 ms later than the 5 ms period
+    late = rig.published("sensors/compass")[-1].accuracy_rad
+    assert late == pytest.approx(0.02 + 0.5 * 0.040, abs=1e-6)
+    assert rig.host.detail.get("compass_late_widened") == 1
