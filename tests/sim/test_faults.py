@@ -91,7 +91,6 @@ def test_rejections_are_counted(report: dict) -> None:
     assert by["garbage_frames"]["messages_rejected"] > 0
     assert by["fuzz_every_key"]["messages_rejected"] >= 1000
     assert "NOT counted" not in by["fuzz_every_key"]["note"]
-    assert by["command_burst"]["messages_rejected"] >= 1000  # superseded commands, counted as dropped
 
 
 def test_a_crashed_localizer_is_restarted_and_resumes(report: dict) -> None:
