@@ -130,7 +130,7 @@ class LocalizerNode(Node):
         self._last_pixels: Any = None
         self._gyro: tuple[int, float] | None = None  # (stamp_ns, rate_rad_s) of the newest compass
         # A clock step is assumed to hide at most this much real time (two periods of the slowest
-        # input of a running node); that much is predicted, the rest of the step is a re-basing.
+        # input of a running node): the set grows by any motion in [0, it]; the rest is a re-basing.
         rates_hz = (config.camera.fps, config.compass.rate_hz, config.odometry.rate_hz)
         self._step_gap_ns = int(2e9 / min(rates_hz))
         # A frame further ahead of the newest odometry than half the core's longest bracketed span
@@ -211,8 +211,8 @@ class LocalizerNode(Node):
         now = self.ctx.now_ns()
         if t - now <= lag_ns:
             return
-        delta = max(min(stamp_ns, now) - self._step_gap_ns, 0) - t
-        self.loc.shift_time(delta)
+        delta = max(min(stamp_ns, now), 0) - t
+        self.loc.shift_time(delta, hidden_ns=self._step_gap_ns)
         self._last_image_ns = max(self._last_image_ns + delta, 0)
         if self._last_estimate_ns is not None:
             self._last_estimate_ns += delta

@@ -452,13 +452,16 @@ class Localizer:
         status = self._advance(stamp_ns)
         return InputStatus.APPLIED if status is InputStatus.DELAYED else status
 
-    def shift_time(self, delta_ns: int) -> None:
+    def shift_time(self, delta_ns: int, hidden_ns: int = 0) -> None:
         """Re-express the state in a clock shifted by delta_ns (the input clock stepped).
 
-        The set does not change; its time and the input history (last odometry sample, integrated
-        spans) move with the clock, so the next inputs, stamped in the new time base, are neither
-        stale nor predicted over a phantom gap. The caller decides how much real time the step hid
-        and puts it into delta_ns (e.g. one input period): that part is predicted as usual.
+        The set's time and the input history (last odometry sample, integrated spans) move with the
+        clock, so the next inputs, stamped in the new time base, are neither stale nor predicted
+        over a phantom gap. How much real time the step hid is not known: `hidden_ns` bounds it, and
+        the set then grows by every motion possible in some time in [0, hidden_ns] (one prediction
+        with [dt] = [0, hidden]). Predicting a guessed span instead would move the set by the guess's
+        error times the speed, out of the truth's reach. With a hidden span the odometry bracket and
+        the spans are dropped: they were measured over a span shorter than the real one.
         """
         delta = _stamp(delta_ns)
         if delta is None or self._t_ns is None:
@@ -467,6 +470,19 @@ class Localizer:
         if self._odo is not None:
             self._odo = (self._odo[0] + delta, *self._odo[1:])
         self._spans = deque((a + delta, b + delta, *rest) for a, b, *rest in self._spans)  # type: ignore[misc]
+        hidden = _stamp(hidden_ns)
+        if hidden is None or hidden <= 0:
+            return
+        p = self.params
+        u1, u2 = self._extrapolate(self._t_ns + hidden)
+        dt_hi = _dt_s(hidden)[1]
+        s_lo, s_hi = div_pos(*mul(u1[0], u1[1], 0.0, dt_hi), p.tile_size_m)
+        w_lo, w_hi = mul(u2[0], u2[1], 0.0, dt_hi)
+        slip = self._slip(dt_hi)
+        self._boxes = [predict_box(b, s_lo, s_hi, w_lo, w_hi, slip) for b in self._boxes]
+        self.counters.predictions += 1
+        self._odo = None
+        self._spans.clear()
 
     # -- output --------------------------------------------------------------------------------
 

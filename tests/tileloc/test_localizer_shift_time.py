@@ -40,3 +40,24 @@ def test_shift_before_any_input_is_a_no_op() -> None:
     loc = Localizer.around(LocalizerParams(), (0.5, 0.5, 0.0), (0.1, 0.1, 0.1))
     loc.shift_time(-NS)
     assert loc.stamp_ns is None
+
+
+def _contains(loc: Localizer, x: float, y: float) -> bool:
+    return any(b[0][0] <= x <= b[0][1] and b[1][0] <= y <= b[1][1] for b in loc.boxes)
+
+
+def test_a_hidden_span_grows_the_set_by_any_motion_in_it() -> None:
+    # 0.1 m/s along x; the step hid between 0 and 66 ms of real time: the robot is anywhere from
+    # where the state was to 6.6 mm (0.04 tiles) further, and the set must hold both ends.
+    loc = _moving()
+    (before,) = loc.boxes
+    loc.shift_time(-2 * NS, hidden_ns=66_000_000)
+    (after,) = loc.boxes
+    y = (before[1][0] + before[1][1]) / 2
+    for x in (before[0][0], before[0][1], before[0][1] + 0.1 * 0.066 / 0.166):
+        assert _contains(loc, x, y)
+    assert after[0][1] - after[0][0] > before[0][1] - before[0][0]  # grown, not moved
+    assert after[0][0] <= before[0][0]
+    # The next sample is bracketed from itself (its span is not known), not from the old one.
+    assert loc.on_odometry(loc.stamp_ns + NS // 50, 0.1, 0.0, 0.01, 0.01) is InputStatus.APPLIED
+    assert loc.counters.gaps == 0
