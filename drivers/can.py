@@ -16,6 +16,12 @@ Why it is built this way:
   deadman hold (`can.deadman_s` − a 50 ms margin for the tick and the bus, so zeros reach the bus
   within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
   Zeros keep being sent every cycle, which also feeds the controllers' own command watchdog.
+- Readings are stamped with the bus's receive time (socketcan: the kernel's, on the same clock as
+  the node), not with the drain that finds them: a tick held up by a flood of commands or the
+  scheduler would otherwise misdate wheel speeds and headings by its lateness, and the localizer's
+  bounds do not allow for that. A receive time that cannot be on the node's clock (0, another time
+  base, the future, older than `RX_STAMP_MAX_AGE_S`) falls back to the drain time, counted
+  `rx_stamp_unusable`, and then a late drain widens the heading by the turn it may hide.
 - Faults never raise: bus errors (error frames, failed sends/receives, bus-off) show in health and
   the bus is reopened with exponential backoff; frames of wrong length or with values outside the
   DBC/EDS ranges are dropped and counted (health.detail `bad_frame:*`, `bad_value:*`).
@@ -57,6 +63,8 @@ MAX_FRAMES_PER_TICK = 1000  # bound one tick's work under a flood
 COMPASS_STALE_S = 0.5
 CAN_ERR_BUSOFF = 0x40  # Linux can/error.h error class bits (in an error frame's id)
 FORBIDDEN_INTERFACES = {"udp_multicast"}  # its traffic leaves the host: never on a robot
+RX_STAMP_MAX_AGE_S = 1.0  # a receive time older than this at the drain is not believed
+RX_STAMP_AHEAD_S = 0.002  # nor one ahead of the node's clock by more than this
 
 
 def wrap_angle(a: float) -> float:
@@ -209,9 +217,9 @@ class CanNode(Node):
             if self.bus is None:
                 self._update_health(now)
                 return
-        # How much later than its period this drain comes: an SBG frame it finds was sent up to that
-        # much before the usual age `compass.latency_s` allows for (a tick held up by a flood of
-        # commands or the scheduler); `_on_euler` widens the heading's accuracy by the turn over it.
+        # How much later than its period this drain comes: an SBG frame it finds without a usable
+        # receive time was sent up to that much before the usual age `compass.latency_s` allows
+        # for; `_on_euler` then widens the heading's accuracy by the turn over it.
         period_ns = 1e9 / self.tick_hz
         self._late_s = 0.0 if self._drain_ns is None else max(0.0, (now - self._drain_ns - period_ns) / 1e9)
         self._drain_ns = now
@@ -350,6 +358,16 @@ class CanNode(Node):
                 return
             self._on_frame(msg, now)
 
+    def _received_ns(self, msg: can.Message, now: int) -> tuple[int, bool]:
+        """When `msg` reached the bus, on the node's clock, and whether that is the bus's own stamp."""
+        ts = msg.timestamp
+        if ts and math.isfinite(ts):
+            t = int(round(ts * NS))
+            if now - RX_STAMP_MAX_AGE_S * NS <= t <= now + RX_STAMP_AHEAD_S * NS:
+                return min(t, now), True
+        self.ctx.count("rx_stamp_unusable")
+        return now, False
+
     def _on_frame(self, msg: can.Message, now: int) -> None:
         if msg.is_error_frame:
             self.ctx.count("error_frames")
@@ -362,15 +380,15 @@ class CanNode(Node):
         cid = msg.arbitration_id
         k = self._by_answer_id.get(cid)
         if k is not None:
-            self._on_sdo_answer(k, bytes(msg.data), now)
+            self._on_sdo_answer(k, bytes(msg.data), now, self._received_ns(msg, now)[0])
             return
         m = self._sbg.get(cid)
         if m is not None:
-            self._on_sbg(m, bytes(msg.data), now)
+            self._on_sbg(m, bytes(msg.data), now, *self._received_ns(msg, now))
             return
         self.ctx.count("foreign_frames")  # other devices on the bus: not ours, not an error
 
-    def _on_sdo_answer(self, k: _Controller, payload: bytes, now: int) -> None:
+    def _on_sdo_answer(self, k: _Controller, payload: bytes, now: int, rx_ns: int) -> None:
         ans = parse_sdo_answer(payload)
         if ans is None:
             self.ctx.count(f"bad_frame:sdo_{k.name}")
@@ -408,26 +426,29 @@ class CanNode(Node):
         if abs(rpm) > r.max_feedback_rpm:
             self.ctx.count(f"bad_value:speed_{k.name}")
             return
-        k.speed_rpm[side] = (rpm, now)
-        self._maybe_publish_odometry(now)
+        k.speed_rpm[side] = (rpm, rx_ns)
+        self._maybe_publish_odometry()
 
-    def _maybe_publish_odometry(self, now: int) -> None:
+    def _maybe_publish_odometry(self) -> None:
+        """Publish once all four wheels answered this cycle, stamped when the last answer arrived."""
         since = self._last_odom_ns if self._last_odom_ns is not None else -1
         speeds: dict[str, list[float]] = {s: [] for s in SIDES}
+        stamp = since
         for k in self._controllers.values():
             for side in SIDES:
                 reading = k.speed_rpm.get(side)
                 if reading is None or reading[1] <= since:
                     return  # wait for all four wheels of this cycle
                 speeds[side].append(self.profile.rpm_to_wheel(reading[0], side, self._radius_m))
+                stamp = max(stamp, reading[1])
         left = sum(speeds["left"]) / len(speeds["left"])
         right = sum(speeds["right"]) / len(speeds["right"])
-        self._last_odom_ns = now
+        self._last_odom_ns = stamp
         self._fb_outstanding = False
         self.ctx.publish(
             "sensors/odometry",
             Odometry(
-                stamp_ns=now,
+                stamp_ns=stamp,
                 v_left_m_s=left,
                 v_right_m_s=right,
                 speed_m_s=(left + right) / 2.0,
@@ -435,7 +456,7 @@ class CanNode(Node):
             ),
         )
 
-    def _on_sbg(self, m: Any, payload: bytes, now: int) -> None:
+    def _on_sbg(self, m: Any, payload: bytes, now: int, rx_ns: int, bus_stamped: bool) -> None:
         short = m.name.removeprefix("SBG_ECAN_MSG_").lower()
         if len(payload) != m.length:
             self.ctx.count(f"bad_frame:{short}")
@@ -451,21 +472,21 @@ class CanNode(Node):
             if (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
                 self.ctx.count(f"bad_value:{short}")
                 return
-        self._sbg_handlers[m.name](values, now)
+        self._sbg_handlers[m.name](values, now, rx_ns, bus_stamped)
 
     def _fresh(self, item: tuple[Any, int] | None, now: int) -> Any:
         return item[0] if item is not None and now - item[1] <= self._stale_ns else None
 
-    def _on_gyro(self, values: dict[str, float], now: int) -> None:
-        self._yaw_rate = (self.profile.sbg.rate_sign * values["GYRO_Z"], now)
+    def _on_gyro(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
+        self._yaw_rate = (self.profile.sbg.rate_sign * values["GYRO_Z"], rx_ns)
 
-    def _on_orientation_acc(self, values: dict[str, float], now: int) -> None:
-        self._yaw_acc = (values["YAW_ACC"], now)
+    def _on_orientation_acc(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
+        self._yaw_acc = (values["YAW_ACC"], rx_ns)
 
-    def _on_status(self, values: dict[str, float], now: int) -> None:
-        self._heading_valid = (bool(values["HEADING_VALID"]), now)
+    def _on_status(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
+        self._heading_valid = (bool(values["HEADING_VALID"]), rx_ns)
 
-    def _on_euler(self, values: dict[str, float], now: int) -> None:
+    def _on_euler(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
         valid = self._fresh(self._heading_valid, now)
         if valid is False:
             self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
@@ -475,14 +496,14 @@ class CanNode(Node):
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)
-        if rate is not None and self._late_s > 0.0:
+        if rate is not None and self._late_s > 0.0 and not bus_stamped:
             accuracy += abs(rate) * self._late_s
             self.ctx.count("compass_late_widened")
         self._last_compass_ns = now
         self.ctx.publish(
             "sensors/compass",
             Compass(
-                stamp_ns=now,
+                stamp_ns=rx_ns,
                 heading_rad=heading,
                 rate_rad_s=0.0 if rate is None else rate,
                 accuracy_rad=min(accuracy, math.pi),

@@ -6,7 +6,9 @@ it), and `vcan0` needs the vcan kernel module and root (absent in containers and
 a directory of Unix datagram sockets, `$XDG_RUNTIME_DIR` or /tmp, `tileloc-can-<uid>/<channel>/`:
 each bus binds one socket there (mode 0700 directory: other users cannot inject frames) and sends
 every frame to every other socket, like a broadcast medium. Frames are not echoed to the sender
-(like socketcan without `receive_own_messages`). With vcan0 available, prefer socketcan.
+(like socketcan without `receive_own_messages`). A received frame's `timestamp` is when it was
+sent (`time.time()`), the moment a kernel CAN stack would stamp it, not when it was read: the
+driver dates readings by it. With vcan0 available, prefer socketcan.
 
 Registered as `[project.entry-points."can.interface"] tileloc_local`, so
 `can.Bus(interface="tileloc_local", channel="sim0")` works in any process.
@@ -24,7 +26,9 @@ import socket
 import struct
 import tempfile
 import time
+import weakref
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -98,9 +102,9 @@ class LocalCanBus(can.BusABC):
                 raw = self._sock.recv(64)
             except BlockingIOError:
                 return None, False
-        arb, flags, dlc, data, _sent = _FRAME.unpack(raw)
+        arb, flags, dlc, data, sent = _FRAME.unpack(raw)
         msg = can.Message(
-            timestamp=time.time(),
+            timestamp=sent,  # the frame's time on the wire, like socketcan's kernel stamp on vcan
             arbitration_id=arb,
             is_extended_id=bool(flags & _EXT),
             is_remote_frame=bool(flags & _RTR),
@@ -121,6 +125,15 @@ class LocalCanBus(can.BusABC):
 
 # -- in-process, single-threaded: the lockstep executor's bus ----------------------------------
 _LOCKSTEP_CHANNELS: dict[Any, list[LockstepCanBus]] = {}
+_LOCKSTEP_CLOCKS: dict[Any, weakref.WeakMethod[Callable[[], int]]] = {}
+
+
+def lockstep_clock(channel: Any, clock: Callable[[], int]) -> None:
+    """Stamp frames on `channel` with `clock` (ns, a bound method: the executor's simulated time).
+
+    Held weakly: the channel never keeps a finished run's executor, and its nodes, alive.
+    """
+    _LOCKSTEP_CLOCKS[channel] = weakref.WeakMethod(clock)
 
 
 class LockstepCanBus(can.BusABC):
@@ -132,8 +145,9 @@ class LockstepCanBus(can.BusABC):
     lockstep executor is one thread that polls with `recv(timeout=0)`, so a frame here is one new
     `Message` (the receiver owns it: no aliasing with the sender's object, whose `data` is copied)
     appended to each other bus's deque. Semantics otherwise follow `virtual`: a broadcast to every
-    other bus on the channel, not echoed to the sender, filters applied, receive timestamps from
-    `time.time()` (log only: the nodes use their clock). A receive never blocks: nothing else could
+    other bus on the channel, not echoed to the sender, filters applied. Frames are stamped at
+    their send on the simulated clock registered with `lockstep_clock` (the driver dates readings
+    by it; `time.time()` without one). A receive never blocks: nothing else could
     send meanwhile, so waiting would only hang; `recv(timeout)` returns None when nothing is queued.
     Not thread-safe, by design.
 
@@ -156,7 +170,9 @@ class LockstepCanBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        ts = time.time()
+        ref = _LOCKSTEP_CLOCKS.get(self.channel_id)
+        clock = ref() if ref is not None else None
+        ts = clock() / 1e9 if clock is not None else time.time()
         full = False
         for peer in self._peers:
             if peer is self:

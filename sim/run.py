@@ -28,6 +28,7 @@ from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
 from tileloc.runtime.node import Node, resolve_node
 from tileloc.runtime.recording import McapWriter, key_path
+from tileloc.sim.canbus import lockstep_clock
 from tileloc.sim.nodes import NS, SimNode, attach_lockstep
 
 log = logging.getLogger("tileloc.sim")
@@ -115,6 +116,8 @@ def local_bus(config: Config) -> Config:
 def build_lockstep(config: Config, names: list[Any]) -> tuple[Lockstep, dict[str, Any]]:
     """A Lockstep with the nodes (registered names or Node classes) added, the sim node woken at its exact event times."""
     ls = Lockstep(config)
+    if config.can.interface == "tileloc_lockstep":
+        lockstep_clock(config.can.channel, ls.clock)  # frames stamped in simulated time
     hosts: dict[str, Any] = {}
     for spec in names:
         cls: type[Node] = spec if isinstance(spec, type) else resolve_node(spec)

@@ -31,7 +31,8 @@ class Rig:
         self.profile = load_profile(self.config)
         self.t_ns = 1_000 * MS
         self.out: list[tuple[int, str, Any]] = []
-        self.dev = can.Bus(interface="virtual", channel=self.channel)  # sees the driver's first frames
+        # Sees the driver's first frames; keeps the stamps `send` gives, like a kernel receive time.
+        self.dev = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
         self.host = NodeHost(CanNode, self.config, lambda: self.t_ns, self._send)
         self.node: CanNode = self.host.node  # type: ignore[assignment]
         self.host.start()
@@ -59,8 +60,10 @@ class Rig:
     def detail(self, key: str, default: Any = 0) -> Any:
         return self.host.detail.get(key, default)
 
-    def send(self, can_id: int, data: bytes) -> None:
-        self.dev.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+    def send(self, can_id: int, data: bytes, stamp_ns: int | None = None) -> None:
+        """Put a device's frame on the bus, received at `stamp_ns` (default: now on the rig clock)."""
+        t = self.t_ns if stamp_ns is None else stamp_ns
+        self.dev.send(can.Message(timestamp=t / 1e9, arbitration_id=can_id, data=data, is_extended_id=False))
 
     def close(self) -> None:
         self.host.stop()

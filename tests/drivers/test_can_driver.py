@@ -176,9 +176,9 @@ def test_a_silent_controller_is_reported_and_stops_odometry(rig: Rig) -> None:
     assert rig.host.status in ("degraded",)
 
 
-def sbg(rig: Rig, name: str, **values: float) -> None:
+def sbg(rig: Rig, name: str, stamp_ns: int | None = None, **values: float) -> None:
     m = rig.profile.db.get_message_by_name(name)
-    rig.send(m.frame_id, m.encode(values))
+    rig.send(m.frame_id, m.encode(values), stamp_ns)
 
 
 def test_compass_heading_rate_and_accuracy_from_sbg_frames(rig: Rig) -> None:
@@ -349,16 +349,43 @@ def test_udp_multicast_is_refused() -> None:
         r.close()
 
 
-def test_a_late_drain_widens_the_heading_by_the_turn_it_may_hide(rig: Rig) -> None:
-    # A tick held up (a flood of commands, the scheduler) finds SBG frames older than compass.latency_s
-    # allows for; while turning at 0.5 rad/s, 40 ms late is 20 mrad more heading uncertainty.
+def test_readings_are_stamped_when_the_bus_received_them_not_when_drained(rig: Rig) -> None:
+    # A tick held up 40 ms (a flood of commands, the scheduler) finds frames that arrived 40 ms ago:
+    # dated by the drain, odometry and heading would be 40 ms late, beyond what the bounds allow.
+    rig.tick()
+    queries = rig.frames()
+    arrived = rig.t_ns
+    answer(rig, queries, {(1, 1): 200, (2, 1): 200, (1, 2): -200, (2, 2): -200})
     sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
     sbg(rig, "SBG_ECAN_MSG_EKF_EULER", ROLL=0, PITCH=0, YAW=0.5)
+    rig.tick(dt_ms=45.0)
+    (o,) = rig.published("sensors/odometry")
+    (c,) = rig.published("sensors/compass")
+    assert o.stamp_ns == arrived and c.stamp_ns == arrived and rig.t_ns - arrived == 45 * MS
+    assert c.accuracy_rad == pytest.approx(0.02)  # its time is known: nothing to widen
+    assert rig.detail("rx_stamp_unusable") == 0
+
+
+@pytest.mark.parametrize("bad_stamp_s", [0.0, 1e9, -5.0])  # none, another time base, 6 s old
+def test_an_unusable_receive_time_falls_back_to_the_drain_and_is_counted(rig: Rig, bad_stamp_s: float) -> None:
+    stamp_ns = int(bad_stamp_s * 1e9) if bad_stamp_s >= 0 else rig.t_ns + int(bad_stamp_s * 1e9)
+    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", stamp_ns=stamp_ns, ROLL=0, PITCH=0, YAW=0.5)
+    rig.tick()
+    (c,) = rig.published("sensors/compass")
+    assert c.stamp_ns == rig.t_ns
+    assert rig.detail("rx_stamp_unusable") == 1
+
+
+def test_a_late_drain_widens_the_heading_by_the_turn_it_may_hide(rig: Rig) -> None:
+    # Without a usable receive time, a tick held up finds SBG frames older than compass.latency_s
+    # allows for; while turning at 0.5 rad/s, 40 ms late is 20 mrad more heading uncertainty.
+    sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", stamp_ns=0, GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
+    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", stamp_ns=0, ROLL=0, PITCH=0, YAW=0.5)
     rig.tick()
     on_time = rig.published("sensors/compass")[-1].accuracy_rad
     assert on_time == pytest.approx(0.02)  # ticks at their period: nothing added
-    sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
-    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", ROLL=0, PITCH=0, YAW=0.5)
+    sbg(rig, "SBG_ECAN_MSG_IMU_GYRO", stamp_ns=0, GYRO_X=0, GYRO_Y=0, GYRO_Z=0.5)
+    sbg(rig, "SBG_ECAN_MSG_EKF_EULER", stamp_ns=0, ROLL=0, PITCH=0, YAW=0.5)
     rig.tick(dt_ms=45.0)  # 40 ms later than the 5 ms period
     late = rig.published("sensors/compass")[-1].accuracy_rad
     assert late == pytest.approx(0.02 + 0.5 * 0.040, abs=1e-6)

@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 import uuid
 
 import can
 import pytest
 
-from tileloc.sim.canbus import bus_dir
+from tileloc.sim.canbus import bus_dir, lockstep_clock
 
 
 def _channel() -> str:
@@ -100,3 +101,42 @@ def test_lockstep_bus_broadcasts_copies_without_echo_and_filters() -> None:
         other.send(can.Message(arbitration_id=1, data=b"", is_extended_id=False))  # alone: nobody hears it
     finally:
         other.shutdown()
+
+
+def test_a_frame_is_stamped_when_sent_not_when_read() -> None:
+    # The driver dates readings by the receive stamp: a frame read 0.2 s late keeps its wire time.
+    ch = _channel()
+    a, b = (can.Bus(interface="tileloc_local", channel=ch) for _ in range(2))
+    try:
+        before = time.time()
+        a.send(can.Message(arbitration_id=0x581, data=b"\x01", is_extended_id=False))
+        after = time.time()
+        time.sleep(0.2)
+        msg = b.recv(timeout=2.0)
+        assert msg is not None and before <= msg.timestamp <= after
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_lockstep_frames_carry_the_registered_simulated_clock() -> None:
+    class Clock:
+        now_ns = 1_234_500_000
+
+        def read(self) -> int:
+            return self.now_ns
+
+    ch, clock = _channel(), Clock()
+    lockstep_clock(ch, clock.read)
+    a, b = (can.Bus(interface="tileloc_lockstep", channel=ch) for _ in range(2))
+    try:
+        a.send(can.Message(arbitration_id=0x581, data=b"\x01", is_extended_id=False))
+        msg = b.recv(timeout=0)
+        assert msg is not None and round(msg.timestamp * 1e9) == 1_234_500_000
+        del clock  # held weakly: a finished run's clock is not kept alive by its channel
+        a.send(can.Message(arbitration_id=0x581, data=b"\x01", is_extended_id=False))
+        msg = b.recv(timeout=0)
+        assert msg is not None and abs(msg.timestamp - time.time()) < 5.0  # wall time again
+    finally:
+        a.shutdown()
+        b.shutdown()
