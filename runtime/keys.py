@@ -51,12 +51,25 @@ RECOVERY: dict[str, Recovery] = {
 }
 
 
+# Paths whose publishers block rather than drop when Zenoh's queues are full: a stop must arrive,
+# even behind a flood of other traffic. Everything else drops (a newer sample follows).
+BLOCKING: frozenset[str] = frozenset({"cmd/estop"})
+
+
+def _path(full_key: str) -> str | None:
+    head, _, rest = full_key.partition("/")
+    return rest.partition("/")[2] if head == PREFIX else None
+
+
+def blocks(full_key: str) -> bool:
+    """Whether a concrete key `tileloc/<robot_id>/<path>` is published with congestion control BLOCK."""
+    return _path(full_key) in BLOCKING
+
+
 def recovery_of(full_key: str) -> Recovery | None:
     """The Recovery of a concrete key `tileloc/<robot_id>/<path>`, if its path has one."""
-    head, _, rest = full_key.partition("/")
-    if head != PREFIX:
-        return None
-    return RECOVERY.get(rest.partition("/")[2])
+    path = _path(full_key)
+    return None if path is None else RECOVERY.get(path)
 
 
 def key(robot_id: str, path: str) -> str:

@@ -18,7 +18,7 @@ import zenoh
 import zenoh.ext
 
 from tileloc.runtime.config import ConfigError, ZenohConfig
-from tileloc.runtime.keys import recovery_of
+from tileloc.runtime.keys import blocks, recovery_of
 from tileloc.runtime.messages import IMAGE, JSON, encode
 
 log = logging.getLogger("tileloc.zenoh")
@@ -97,16 +97,19 @@ class ZenohBus:
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[tuple[str, bool], Any] = {}
         self._subscribers: list[Any] = []
 
-    def put(self, key: str, payload: bytes, encoding: str) -> None:
-        pub = self._publishers.get(key)
+    def put(self, key: str, payload: bytes, encoding: str, block: bool | None = None) -> None:
+        """Publish; `block` (default: `keys.BLOCKING`) waits out full queues instead of dropping."""
+        block = blocks(key) if block is None else block
+        pub = self._publishers.get((key, block))
         if pub is None:
             enc = zenoh.Encoding.APPLICATION_JSON if encoding == JSON else zenoh.Encoding(encoding)
             rec = recovery_of(key)
             if rec is None:
-                pub = self.session.declare_publisher(key, encoding=enc)
+                cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+                pub = self.session.declare_publisher(key, encoding=enc, congestion_control=cc)
             else:
                 pub = zenoh.ext.declare_advanced_publisher(
                     self.session,
@@ -118,12 +121,12 @@ class ZenohBus:
                     ),
                     publisher_detection=True,
                 )
-            self._publishers[key] = pub
+            self._publishers[(key, block)] = pub
         pub.put(payload)
 
-    def publish(self, key: str, msg: Any) -> None:
+    def publish(self, key: str, msg: Any, block: bool | None = None) -> None:
         payload, encoding = encode(msg)
-        self.put(key, payload, encoding)
+        self.put(key, payload, encoding, block)
 
     def subscribe(self, key_expr: str, callback: Callable[[str, bytes], None], recover: bool = False) -> None:
         """`callback(key, payload)` runs on a Zenoh thread: bridge it, do no work there.

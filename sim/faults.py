@@ -1505,8 +1505,10 @@ def run_command_burst(quick: bool) -> ScenarioResult:
         t0 = time.monotonic()
         burst_ns.append(time.time_ns())
         for i in range(n_burst):
-            w.bus.publish(
-                cmd_key, WheelCommand(stamp_ns=time.time_ns(), seq=i + 1, left_m_s=0.02, right_m_s=0.02)
+            w.bus.publish(  # block, not drop: every command sent must reach the node's accounting
+                cmd_key,
+                WheelCommand(stamp_ns=time.time_ns(), seq=i + 1, left_m_s=0.02, right_m_s=0.02),
+                block=True,
             )
             if i % 1000 == 0:
                 w.sample_memory()

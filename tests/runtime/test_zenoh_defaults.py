@@ -129,3 +129,37 @@ def test_garbage_over_zenoh_is_counted_and_the_node_keeps_working(
         proc.wait(timeout=10)
         probe.close()
         router.close()
+
+
+def test_an_estop_is_published_blocking_and_a_sensor_sample_dropping() -> None:
+    # Under congestion Zenoh drops samples of a DROP publisher: fine for a stream (a newer sample
+    # follows), not for a stop. A peer session without endpoints or scouting: nothing leaves it.
+    import zenoh
+
+    from tileloc.runtime.keys import key
+    from tileloc.runtime.messages import Estop, WheelCommand
+    from tileloc.runtime.zenoh_session import ZenohBus
+
+    zc = zenoh.Config()
+    for path, value in (("mode", '"peer"'), ("scouting/multicast/enabled", "false"),
+                        ("scouting/gossip/enabled", "false"), ("listen/endpoints", "[]")):  # fmt: skip
+        zc.insert_json5(path, value)
+    bus = ZenohBus(zenoh.open(zc))
+    got: list[str] = []
+    try:
+        bus.subscribe("tileloc/r/**", lambda k, _p: got.append(k))
+        bus.publish(key("r", "cmd/estop"), Estop(stamp_ns=1, stop=True))
+        bus.publish(key("r", "cmd/wheels"), WheelCommand(stamp_ns=1, seq=1, left_m_s=0.0, right_m_s=0.0))
+        bus.publish(key("r", "cmd/wheels"), WheelCommand(stamp_ns=2, seq=2, left_m_s=0.0, right_m_s=0.0), block=True)
+        cc = {k: p.congestion_control for k, p in bus._publishers.items()}
+        assert cc == {
+            ("tileloc/r/cmd/estop", True): zenoh.CongestionControl.BLOCK,
+            ("tileloc/r/cmd/wheels", False): zenoh.CongestionControl.DROP,
+            ("tileloc/r/cmd/wheels", True): zenoh.CongestionControl.BLOCK,
+        }
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sorted(got) == ["tileloc/r/cmd/estop", "tileloc/r/cmd/wheels", "tileloc/r/cmd/wheels"]
+    finally:
+        bus.close()
