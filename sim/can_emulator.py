@@ -247,6 +247,10 @@ class SaturnCanEmulator:
         self.heading_valid = True
         self._rx_ts = 0.0
 
+    def start_at(self, t_ns: int) -> None:
+        """Begin the device clock at `t_ns` (the simulator's world starts after its slow setup)."""
+        self.now_ns = self._next_compass_ns = self._next_status_ns = t_ns
+
     # -- the device side of SDO ----------------------------------------------------------------
     def _on_write(self, k: _Controller, index: int, subindex: int, od: Any, data: bytes) -> None:
         r = self.profile.roboteq
@@ -397,9 +401,13 @@ class SaturnCanEmulator:
 
     def _release_delayed(self, now: int) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            self._bus_send(heapq.heappop(self._delayed)[2])
+            release, _, msg = heapq.heappop(self._delayed)
+            self._bus_send(msg, release)
 
-    def _bus_send(self, msg: can.Message) -> None:
+    def _bus_send(self, msg: can.Message, at_ns: int | None = None) -> None:
+        # Stamped with the device's time (what the plant was stepped to): a bus that preserves
+        # timestamps carries it, so a late emulator does not misdate the state it reports.
+        msg.timestamp = (self.now_ns if at_ns is None else at_ns) / NS
         try:
             self.bus.send(msg)
             self.sent += 1

@@ -8,7 +8,9 @@ each bus binds one socket there (mode 0700 directory: other users cannot inject 
 every frame to every other socket, like a broadcast medium. Frames are not echoed to the sender
 (like socketcan without `receive_own_messages`). A received frame's `timestamp` is when it was
 sent (`time.time()`), the moment a kernel CAN stack would stamp it, not when it was read: the
-driver dates readings by it. With vcan0 available, prefer socketcan.
+driver dates readings by it. A sender opened with `preserve_timestamps=True` (as python-can's
+`virtual`) sends its frames' own `timestamp` instead: the emulator's device time, so a simulator
+running late does not date the world's state by when the frame finally left. With vcan0 available, prefer socketcan.
 
 Registered as `[project.entry-points."can.interface"] tileloc_local`, so
 `can.Bus(interface="tileloc_local", channel="sim0")` works in any process.
@@ -53,8 +55,9 @@ def bus_dir(channel: str) -> Path:
 class LocalCanBus(can.BusABC):
     """One node on a `tileloc_local` channel (see module docstring)."""
 
-    def __init__(self, channel: Any = "default", **kwargs: Any) -> None:
+    def __init__(self, channel: Any = "default", preserve_timestamps: bool = False, **kwargs: Any) -> None:
         self.channel_info = f"tileloc_local:{channel}"
+        self._preserve = preserve_timestamps
         self._dir = bus_dir(str(channel))
         self._path = self._dir / f"{os.getpid()}-{next(_ids)}.sock"
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -76,7 +79,8 @@ class LocalCanBus(can.BusABC):
         flags = (_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
         flags |= _ERR if msg.is_error_frame else 0
         data = bytes(msg.data)
-        frame = _FRAME.pack(msg.arbitration_id, flags, len(data), data.ljust(8, b"\0"), time.time())
+        sent = msg.timestamp if self._preserve and msg.timestamp else time.time()
+        frame = _FRAME.pack(msg.arbitration_id, flags, len(data), data.ljust(8, b"\0"), sent)
         self._refresh_peers()
         for peer in list(self._peers):
             try:

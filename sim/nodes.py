@@ -75,10 +75,18 @@ class SimNode(Node):
 
     # -- lifecycle ------------------------------------------------------------------------------
     def start(self) -> None:
-        t0 = self.ctx.now_ns()
         cfg = self.config
-        self.world = World(cfg, start_ns=t0)
-        self.camera = SimCamera(cfg, self.world.rngs["camera"])
+        self.world = World(cfg)
+        self.camera = SimCamera(cfg, self.world.rngs["camera"])  # builds the floor texture: ~0.5 s
+        if self.mode != "direct":
+            self.emulator = make_emulator(cfg, self.world)  # parses the EDS and DBC: ~0.1 s
+        # The world's clock starts once the slow parts are built: anchored before them, its first
+        # events would all come due at once and go out as a burst of back-dated frames, which a
+        # localizer without odometry yet must assume the robot could have moved through.
+        t0 = self.ctx.now_ns()
+        self.world.t_ns = t0
+        if self.emulator is not None:
+            self.emulator.start_at(t0)
         self._cadences = {TRUTH: Cadence(t0, cfg.sim.truth_hz), CAMERA: Cadence(t0, cfg.camera.fps)}
         self._emit = {TRUTH: self._truth, CAMERA: self._frame}
         if self.mode == "direct":
@@ -87,7 +95,6 @@ class SimNode(Node):
             self._emit[COMPASS] = self._compass
             self._emit[ODOMETRY] = self._odometry
         else:
-            self.emulator = make_emulator(cfg, self.world)
             self._cadences[CAN] = Cadence(t0, emulator_rate_hz(cfg))
             self._emit[CAN] = self._can
         self._truth()
@@ -303,7 +310,9 @@ def make_emulator(config: Config, world: World) -> Any:
     server_log = logging.getLogger("canopen.sdo.server")
     server_log.setLevel(max(server_log.getEffectiveLevel(), logging.WARNING))
     c = config.can
-    bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate)
+    # The emulator's frames carry its device time (tileloc_local keeps them; sim/canbus.py).
+    extra = {"preserve_timestamps": True} if c.interface == "tileloc_local" else {}
+    bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **extra)
     return SaturnCanEmulator(bus, config, SaturnPlant(world), step_plant=False, start_ns=world.t_ns)
 
 

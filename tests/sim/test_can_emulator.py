@@ -297,3 +297,30 @@ def test_lockstep_real_time_rates(sim: Sim) -> None:
     }
     assert n["sensors/compass"] == pytest.approx(50, abs=1)
     assert n["sensors/odometry"] == pytest.approx(50, abs=2)
+
+
+def test_frames_carry_the_device_time_they_describe() -> None:
+    # A simulator scheduled late sends its answers late; on a bus that keeps timestamps (the sim's
+    # tileloc_local) they still say when the plant was in the state they report.
+    ch = f"emu-{uuid.uuid4().hex}"
+    config = load_config(overrides=[f"can.channel={ch}", *QUIET])
+    client = can.Bus(interface="tileloc_local", channel=ch)
+    t_ns = 1_700_000_000_123_000_000
+    emu_bus = can.Bus(interface="tileloc_local", channel=ch, preserve_timestamps=True)
+    emu = SaturnCanEmulator(emu_bus, config, start_ns=t_ns - MS)
+    try:
+        client.send(
+            can.Message(
+                arbitration_id=0x601, data=struct.pack("<BHB4x", 0x40, 0x2103, 1), is_extended_id=False
+            )
+        )
+        for _ in range(100):
+            emu.poll(t_ns)
+            if (m := client.recv(timeout=0.05)) is not None and m.arbitration_id == 0x581:
+                break
+        else:
+            raise AssertionError("no SDO answer")
+        assert m.timestamp == pytest.approx(t_ns / NS, abs=1e-6)
+    finally:
+        emu.bus.shutdown()
+        client.shutdown()

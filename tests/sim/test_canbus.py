@@ -140,3 +140,18 @@ def test_lockstep_frames_carry_the_registered_simulated_clock() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_a_sender_that_preserves_timestamps_sends_its_own() -> None:
+    ch = _channel()
+    a = can.Bus(interface="tileloc_local", channel=ch, preserve_timestamps=True)
+    b = can.Bus(interface="tileloc_local", channel=ch)
+    try:
+        a.send(can.Message(timestamp=12.5, arbitration_id=0x581, data=b"\x01", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x581, data=b"\x02", is_extended_id=False))  # none: now
+        first, second = b.recv(timeout=2.0), b.recv(timeout=2.0)
+        assert first is not None and first.timestamp == 12.5
+        assert second is not None and abs(second.timestamp - time.time()) < 5.0
+    finally:
+        a.shutdown()
+        b.shutdown()
