@@ -10,7 +10,9 @@ The state is persisted (atomic write, `localizer.state_file`, every `state_perio
 and resumed on start. Over Zenoh the odometry input is a recovering subscription: the CAN driver's
 cache supplies the samples of the downtime (and of a link loss), frames and compass fixes wait for
 them (`_hold`), so the gap is integrated from odometry as if there had been none; without them it
-is predicted with the a-priori bounds, which still keeps the truth enclosed.
+is predicted with the a-priori bounds, which still keeps the truth enclosed. A fresh start holds
+its first measurements until the first odometry sample too, and the initial pose holds from there:
+nothing is published before it (up to HISTORY_WAIT_S), so nothing moves the robot before it.
 """
 
 from __future__ import annotations
@@ -145,7 +147,11 @@ class LocalizerNode(Node):
         self._history_floor_ns: int | None = self._last_odometry_ns  # fresh start: set in start()
         self._odometry_absent = False  # a hold ran out without odometry: nothing waits any more
         self._odometry_rx_ns = 0  # node time the last odometry sample arrived
-        self._awaiting_history = self._resumed  # until the first sample after the saved state
+        # Until the first odometry sample after the start (or after the saved state): measurements
+        # wait for it (`_hold`), up to HISTORY_WAIT_S. A fresh start anchors the prior at that sample:
+        # taken before it, the first frames would predict the driver's start-up (hundreds of ms on a
+        # busy machine) with the a-priori bounds, beyond a tile, and the controller would never move.
+        self._awaiting_history = True
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
         self._timing = FrameTiming()
 
@@ -306,8 +312,14 @@ class LocalizerNode(Node):
             self._held[kind] = held
             self._expire()
         last_odo = self._last_odometry_ns
-        if self._odometry_absent or last_odo is None:
+        if self._odometry_absent:
             return False
+        if last_odo is None:
+            if not self._awaiting_history:
+                return False
+            self.ctx.count(f"{kind}_held")  # a fresh start, no odometry yet
+            self._held[kind] = (msg, self.ctx.now_ns())
+            return True
         ahead_ns = msg.stamp_ns - last_odo
         stalled = self.ctx.now_ns() - self._odometry_rx_ns > self._stall_ns
         if ahead_ns > self._hold_gap_ns or (ahead_ns > 0 and stalled):
@@ -336,9 +348,10 @@ class LocalizerNode(Node):
         through, odometry keeps arriving and the measurement keeps waiting for it)."""
         now, hold_ns = self.ctx.now_ns(), IMAGE_HOLD_S * 1e9
         if self._awaiting_history:
-            # Resumed and no odometry yet: the history of the downtime is a query to the driver's
-            # cache, slower than the next frame on a busy machine. Taking the frame first would
-            # predict the whole downtime with the a-priori bounds, for good (a CI run stayed lost).
+            # No odometry yet since the start. Resumed: the history of the downtime is a query to
+            # the driver's cache, slower than the next frame on a busy machine; taking the frame
+            # first would predict the whole downtime with the a-priori bounds, for good (a CI run
+            # stayed lost). Fresh: the driver may still be starting (see __init__).
             return now - held_at_ns >= HISTORY_WAIT_S * 1e9
         if now - held_at_ns >= IMAGE_HOLD_MAX_S * 1e9:
             return True  # odometry flows but never reaches the frame: do not starve the camera

@@ -35,6 +35,7 @@ def _odo(t: int, speed: float = 0.1, turn: float = 0.0) -> m.Odometry:
 
 def test_bit_identical_frames_are_refused_as_frozen() -> None:
     ls, host = _rig()
+    _send(ls, "sensors/odometry", _odo(1))  # a fresh localizer's frames wait for the first sample
     pixels = np.random.default_rng(1).integers(0, 256, (48, 64), dtype=np.uint8)
     for k in range(1, 4):
         _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=k * NS // 30, width=64, height=48), pixels))
@@ -188,6 +189,29 @@ def test_after_a_stall_a_compass_fix_ahead_of_the_odometry_waits_too() -> None:
         _send(ls, "sensors/odometry", _odo(k * NS // 50))
     assert not host.node._held and loc.counters.compass_updates >= 1
     assert "odometry_stale" not in host.detail
+
+
+def test_a_fresh_start_holds_its_measurements_until_the_first_odometry() -> None:
+    # A driver still starting (its first speed answers lost on a busy machine) leaves frames and
+    # headings without odometry: taken, they would predict that time with the a-priori bounds.
+    from tileloc.runtime.localizer_node import HISTORY_WAIT_S
+
+    ls, host = _rig()
+    _send(ls, "sensors/compass", m.Compass(stamp_ns=NS // 100, heading_rad=0.0, accuracy_rad=0.02))
+    _send(ls, "camera/image", _frame(NS // 30, 9))
+    ls.run_for(0.5)
+    assert host.detail.get("image_held") == 1 and host.detail.get("compass_held") == 1
+    assert host.node.loc.stamp_ns is None and "state/estimate" not in host.published
+    _send(ls, "sensors/odometry", _odo(NS // 20))
+    assert not host.node._held and host.node.loc.stamp_ns == NS // 20  # the prior holds from here
+    assert host.node.loc.counters.gaps == 0 and host.node.loc.counters.predictions == 0
+
+    ls2, host2 = _rig()  # no odometry ever: after HISTORY_WAIT_S the frames are taken as they come
+    _send(ls2, "camera/image", _frame(NS // 30, 9))
+    ls2.run_for(HISTORY_WAIT_S + 0.1)
+    assert not host2.node._held and host2.node.loc.stamp_ns == NS // 30
+    _send(ls2, "camera/image", _frame(ls2.now_ns, 10))
+    assert host2.node._last_image_ns == ls2.now_ns
 
 
 def test_odometry_from_before_a_fresh_start_is_counted_not_integrated() -> None:
