@@ -1151,7 +1151,7 @@ def _real_run(
     `extra_sets(tmp)` adds overrides that need the run's temporary folder, `cleanup` ends whatever
     the fault started (a router).
     """
-    tmp = Path(tempfile.mkdtemp(prefix="tileloc-faults-"))
+    tmp = Path(tempfile.mkdtemp(prefix=f"{name}-", dir=_TMP_ROOT))
     proc, sets, rid, rec = _launch_recorded_sim(
         tmp / f"{name}.mcap", duration_s, extra_sets(tmp) if extra_sets else None, private=private,
         extra_args=extra_args,
@@ -1533,7 +1533,9 @@ def run_command_burst(quick: bool) -> ScenarioResult:
     odo_hz = (
         after.published.get("sensors/odometry", 0) - before.published.get("sensors/odometry", 0)
     ) / span_s
-    want_hz = run.w.config.odometry.rate_hz
+    from tileloc.sim.scenario import sim_config
+
+    want_hz = sim_config("default", None, run.sets).odometry.rate_hz  # the sim's scenario, not the defaults
     if restarts:
         why.append(f"the can node was restarted {restarts}x")
     if got + dropped < 0.9 * n_burst:
@@ -1570,22 +1572,34 @@ REAL: dict[str, Callable[[bool], ScenarioResult]] = {
 QUICK = (
     "camera_blackout_1s", "frozen_frame", "garbage_frames", "wheel_slip_burst", "odometry_dropout",
     "clock_step_back", "can_silence", "fuzz_every_key", "process_crashes", "zenoh_link_loss",
-    "zenoh_router_restart",
+    "zenoh_router_restart", "command_burst",
 )  # fmt: skip
-# Not in the quick set: command_burst. In 2 of 3 CI-like runs the flood held the CAN node's tick up
-# and one or two estimates excluded the truth (enclosure 0.995-0.998): the driver stamps SBG and
-# wheel-speed answers at its drain, so a late drain misdates them (see issue 9's closing note).
 
 
 def scenario_names() -> list[str]:
     return [f.name for f in FAST_FAULTS] + list(REAL)
 
 
+# Where the real-process scenarios put their recordings; run_suite removes it when done (a full
+# suite leaves about 10 MB otherwise). None: the system's temporary folder, left for inspection.
+_TMP_ROOT: str | None = None
+
+
 def run_suite(only: list[str] | None = None, quick: bool = False) -> dict[str, Any]:
+    global _TMP_ROOT
     names = only or (list(QUICK) if quick else scenario_names())
     unknown = sorted(set(names) - set(scenario_names()))
     if unknown:
         raise ValueError(f"unknown scenarios {unknown}; known: {', '.join(scenario_names())}")
+    with tempfile.TemporaryDirectory(prefix="tileloc-faults-") as root:
+        _TMP_ROOT = root
+        try:
+            return _run_all(names, quick)
+        finally:
+            _TMP_ROOT = None
+
+
+def _run_all(names: list[str], quick: bool) -> dict[str, Any]:
     results: list[ScenarioResult] = []
     by_name = {f.name: f for f in FAST_FAULTS}
     for name in names:
