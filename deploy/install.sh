@@ -124,7 +124,8 @@ if [[ ! "$channel" =~ ^[A-Za-z0-9_.-]+$ ]]; then
 fi
 
 # 4. CAN through systemd-networkd, and the units, with the interface name substituted.
-install -d -m 0755 "$network" "$units" "$units/tileloc@can.service.d" "$units/tileloc@camera.service.d"
+install -d -m 0755 "$network" "$units" "$units/tileloc@can.service.d" "$units/tileloc@camera.service.d" \
+    "$units/tileloc@localizer.service.d"
 sed -e "s/can0/$channel/g" -e "s/^BitRate=.*/BitRate=$bitrate/" \
     "$here/network/80-tileloc-can0.network" > "$network/80-tileloc-$channel.network"
 install -m 0644 "$here/systemd/tileloc.target" "$here/systemd/tileloc-router.service" \
@@ -132,6 +133,7 @@ install -m 0644 "$here/systemd/tileloc.target" "$here/systemd/tileloc-router.ser
 sed -e "s/can0/$channel/g" "$here/systemd/tileloc@can.service.d/10-can.conf" \
     > "$units/tileloc@can.service.d/10-can.conf"
 install -m 0644 "$here/systemd/tileloc@camera.service.d/10-camera.conf" "$units/tileloc@camera.service.d/"
+install -m 0644 "$here/systemd/tileloc@localizer.service.d/10-localizer.conf" "$units/tileloc@localizer.service.d/"
 
 if ((live)); then
     systemctl daemon-reload

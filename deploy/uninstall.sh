@@ -29,7 +29,7 @@ if ((live)); then
     systemctl stop 'tileloc@*.service' tileloc-router.service 2>/dev/null || true
 fi
 rm -rf "$units/tileloc.target" "$units/tileloc-router.service" "$units/tileloc@.service" \
-    "$units/tileloc@can.service.d" "$units/tileloc@camera.service.d"
+    "$units/tileloc@can.service.d" "$units/tileloc@camera.service.d" "$units/tileloc@localizer.service.d"
 rm -f "$root"/etc/systemd/network/80-tileloc-*.network
 rm -rf "$root/opt/tileloc"
 if ((purge)); then

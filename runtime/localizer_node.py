@@ -154,6 +154,7 @@ class LocalizerNode(Node):
         self._awaiting_history = True
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
         self._timing = FrameTiming()
+        self.realtime_priority = config.localizer.realtime_priority
 
     # -- start and persistence -------------------------------------------------------------------
     def start(self) -> None:

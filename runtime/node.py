@@ -89,6 +89,9 @@ class Node:
     inputs: ClassVar[dict[str, str | Input]] = {}
     outputs: ClassVar[tuple[str, ...]] = ()
     tick_hz: ClassVar[float | None] = None
+    # Real time only: run the node's process SCHED_FIFO at this priority (0: the normal scheduler).
+    # An instance may set it from config; the lockstep executor ignores it (one process for all).
+    realtime_priority: int = 0
 
     def __init__(self, config: Config, ctx: Context) -> None:
         self.config = config

@@ -104,6 +104,26 @@ def one_opencv_thread() -> None:
         cv2.setNumThreads(1)
 
 
+def realtime_priority(priority: int) -> str:
+    """Every thread of this process SCHED_FIFO at `priority`; returns what was done, for health.
+
+    All threads, not just the caller: Zenoh's and the executor's threads exist before the node
+    starts and carry its frames. Refused (no CAP_SYS_NICE, no RTPRIO limit), it stays as it was.
+    """
+    if priority <= 0:
+        return "normal"
+    param = os.sched_param(priority)
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                pass  # a thread that ended meanwhile
+    except OSError as exc:
+        return f"normal (fifo:{priority} refused: {exc.strerror or exc})"
+    return f"fifo:{priority}"
+
+
 async def run_node(
     node_cls: type[Node],
     config: Config,
@@ -136,6 +156,11 @@ async def run_node(
         )
 
     host.start()
+    if host.node.realtime_priority:
+        sched = realtime_priority(host.node.realtime_priority)
+        host.node.ctx.set_detail("sched", sched)
+        if sched.startswith("normal"):
+            log.warning("node %s: %s", host.name, sched)
     tasks: list[asyncio.Task[Any]] = []
 
     async def dispatch() -> None:

@@ -46,6 +46,7 @@ def test_install_stages_units_config_and_can_network(tmp_path: Path) -> None:
     assert "Name=can1" in network and "BitRate=250000" in network
     can = (units / "tileloc@can.service.d/10-can.conf").read_text()
     assert "sys-subsystem-net-devices-can1.device" in can and "can0" not in can
+    assert "LimitRTPRIO=10" in (units / "tileloc@localizer.service.d/10-localizer.conf").read_text()
     etc = root / "etc/tileloc"
     assert (etc / "config.yaml").read_text() == cfg.read_text()
     users = dict(line.split(":", 1) for line in (etc / "zenoh/users.txt").read_text().split())
