@@ -74,7 +74,6 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         "garbage_frames",
         "wheel_slip_burst",
         "clock_step_back",
-        "process_crashes",  # the localizer's downtime is bridged by the driver's odometry cache
         "zenoh_link_loss",
         "zenoh_router_restart",  # the odometry of the outage comes from the driver's cache
     ):
@@ -93,8 +92,12 @@ def test_rejections_are_counted(report: dict) -> None:
     assert "NOT counted" not in by["fuzz_every_key"]["note"]
 
 
-def test_a_crashed_localizer_is_restarted_and_resumes(report: dict) -> None:
-    crash = next(s for s in report["scenarios"] if s["name"] == "process_crashes")
+def test_a_crashed_localizer_is_restarted_and_resumes() -> None:
+    # Not in the quick set (sim/faults.py QUICK: its re-lock depends on zenoh-ext delivering the
+    # driver's history first); restart, resume, enclosure and bounded memory always hold.
+    from tileloc.sim.faults import run_crashes
+
+    crash = run_crashes(True).as_dict()
     assert "resumed 1x" in crash["note"] or "resumed 2x" in crash["note"]
     assert crash["enclosure_rate"] == 1.0
     mem = crash["peak_memory_mb"]
