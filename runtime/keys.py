@@ -27,7 +27,6 @@ KEYS: dict[str, tuple[type, str]] = {
 }
 
 
-
 @dataclass(frozen=True)
 class Recovery:
     """How much of a key's past its publishers keep for subscribers that missed it.

@@ -316,14 +316,12 @@ class LocalizerNode(Node):
         if self._odometry_absent:
             return False
         if last_odo is None:
-            if not self._awaiting_history:
-                return False
-            self.ctx.count(f"{kind}_held")  # a fresh start, no odometry yet
-            self._held[kind] = (msg, self.ctx.now_ns())
-            return True
-        ahead_ns = msg.stamp_ns - last_odo
-        stalled = self.ctx.now_ns() - self._odometry_rx_ns > self._stall_ns
-        if ahead_ns > self._hold_gap_ns or (ahead_ns > 0 and stalled):
+            wait = self._awaiting_history  # a fresh start, no odometry yet
+        else:
+            ahead_ns = msg.stamp_ns - last_odo
+            stalled = self.ctx.now_ns() - self._odometry_rx_ns > self._stall_ns
+            wait = ahead_ns > self._hold_gap_ns or (ahead_ns > 0 and stalled)
+        if wait:
             self.ctx.count(f"{kind}_held")
             self._held[kind] = (msg, self.ctx.now_ns())
             return True

@@ -106,15 +106,16 @@ class ZenohBus:
         pub = self._publishers.get((key, block))
         if pub is None:
             enc = zenoh.Encoding.APPLICATION_JSON if encoding == JSON else zenoh.Encoding(encoding)
+            cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             rec = recovery_of(key)
             if rec is None:
-                cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
                 pub = self.session.declare_publisher(key, encoding=enc, congestion_control=cc)
             else:
                 pub = zenoh.ext.declare_advanced_publisher(
                     self.session,
                     key,
                     encoding=enc,
+                    congestion_control=cc,
                     cache=zenoh.ext.CacheConfig(rec.cache_samples),
                     sample_miss_detection=zenoh.ext.MissDetectionConfig(
                         heartbeat=HEARTBEAT_S, sporadic_heartbeat=None

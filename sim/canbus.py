@@ -10,7 +10,8 @@ every frame to every other socket, like a broadcast medium. Frames are not echoe
 sent (`time.time()`), the moment a kernel CAN stack would stamp it, not when it was read: the
 driver dates readings by it. A sender opened with `preserve_timestamps=True` (as python-can's
 `virtual`) sends its frames' own `timestamp` instead: the emulator's device time, so a simulator
-running late does not date the world's state by when the frame finally left. With vcan0 available, prefer socketcan.
+running late does not date the world's state by when the frame finally left. With vcan0
+available, prefer socketcan.
 
 Registered as `[project.entry-points."can.interface"] tileloc_local`, so
 `can.Bus(interface="tileloc_local", channel="sim0")` works in any process.
@@ -135,6 +136,8 @@ _LOCKSTEP_CLOCKS: dict[Any, weakref.WeakMethod[Callable[[], int]]] = {}
 def lockstep_clock(channel: Any, clock: Callable[[], int]) -> None:
     """Stamp frames on `channel` with `clock` (ns, a bound method: the executor's simulated time).
 
+    Call it before the channel's buses are opened: each bus looks its clock up once.
+
     Held weakly: the channel never keeps a finished run's executor, and its nodes, alive.
     """
     _LOCKSTEP_CLOCKS[channel] = weakref.WeakMethod(clock)
@@ -167,6 +170,7 @@ class LockstepCanBus(can.BusABC):
         self._rx_limit = int(rx_queue_size)
         self._open = False
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+        self._clock = _LOCKSTEP_CLOCKS.get(channel)  # registered before the run's nodes open buses
         self._peers = _LOCKSTEP_CHANNELS.setdefault(channel, [])
         self._peers.append(self)
         self._open = True
@@ -174,8 +178,7 @@ class LockstepCanBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._open:
             raise can.CanOperationError("Cannot operate on a closed bus")
-        ref = _LOCKSTEP_CLOCKS.get(self.channel_id)
-        clock = ref() if ref is not None else None
+        clock = self._clock() if self._clock is not None else None
         ts = clock() / 1e9 if clock is not None else time.time()
         full = False
         for peer in self._peers:

@@ -1151,7 +1151,7 @@ def _real_run(
     `extra_sets(tmp)` adds overrides that need the run's temporary folder, `cleanup` ends whatever
     the fault started (a router).
     """
-    tmp = Path(tempfile.mkdtemp(prefix=f"{name}-", dir=_TMP_ROOT))
+    tmp = Path(tempfile.mkdtemp(prefix=f"tileloc-faults-{name}-", dir=_TMP_ROOT))
     proc, sets, rid, rec = _launch_recorded_sim(
         tmp / f"{name}.mcap", duration_s, extra_sets(tmp) if extra_sets else None, private=private,
         extra_args=extra_args,
@@ -1574,7 +1574,7 @@ QUICK = (
     "clock_step_back", "can_silence", "fuzz_every_key", "zenoh_link_loss", "zenoh_router_restart",
     "command_burst",
 )  # fmt: skip
-# Not in the quick set: process_crashes. In 2 of about 6 runs the restarted localizer received no
+# Not in the quick set: process_crashes. In 2 of 14 runs the restarted localizer received no
 # odometry history from the driver's cache (odometry_before_start 0: zenoh-ext's AdvancedSubscriber
 # delivered a live sample first), predicted the 0.6 s downtime a priori and stayed ambiguous; the
 # truth stayed enclosed. It runs in the full suite; an explicit history query would fix it.
@@ -1584,8 +1584,8 @@ def scenario_names() -> list[str]:
     return [f.name for f in FAST_FAULTS] + list(REAL)
 
 
-# Where the real-process scenarios put their recordings; run_suite removes it when done (a full
-# suite leaves about 10 MB otherwise). None: the system's temporary folder, left for inspection.
+# Where the real-process scenarios put their recordings (0.5-1 MB each); run_suite removes it when
+# done. None (a scenario run on its own): the system's temporary folder, left for inspection.
 _TMP_ROOT: str | None = None
 
 

@@ -367,7 +367,9 @@ def test_readings_are_stamped_when_the_bus_received_them_not_when_drained(rig: R
 
 
 @pytest.mark.parametrize("bad_stamp_s", [0.0, 1e9, -5.0])  # none, another time base, 6 s old
-def test_an_unusable_receive_time_falls_back_to_the_drain_and_is_counted(rig: Rig, bad_stamp_s: float) -> None:
+def test_an_unusable_receive_time_falls_back_to_the_drain_and_is_counted(
+    rig: Rig, bad_stamp_s: float
+) -> None:
     stamp_ns = int(bad_stamp_s * 1e9) if bad_stamp_s >= 0 else rig.t_ns + int(bad_stamp_s * 1e9)
     sbg(rig, "SBG_ECAN_MSG_EKF_EULER", stamp_ns=stamp_ns, ROLL=0, PITCH=0, YAW=0.5)
     rig.tick()

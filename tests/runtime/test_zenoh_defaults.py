@@ -150,7 +150,9 @@ def test_an_estop_is_published_blocking_and_a_sensor_sample_dropping() -> None:
         bus.subscribe("tileloc/r/**", lambda k, _p: got.append(k))
         bus.publish(key("r", "cmd/estop"), Estop(stamp_ns=1, stop=True))
         bus.publish(key("r", "cmd/wheels"), WheelCommand(stamp_ns=1, seq=1, left_m_s=0.0, right_m_s=0.0))
-        bus.publish(key("r", "cmd/wheels"), WheelCommand(stamp_ns=2, seq=2, left_m_s=0.0, right_m_s=0.0), block=True)
+        bus.publish(
+            key("r", "cmd/wheels"), WheelCommand(stamp_ns=2, seq=2, left_m_s=0.0, right_m_s=0.0), block=True
+        )
         cc = {k: p.congestion_control for k, p in bus._publishers.items()}
         assert cc == {
             ("tileloc/r/cmd/estop", True): zenoh.CongestionControl.BLOCK,

@@ -95,9 +95,9 @@ def test_rejections_are_counted(report: dict) -> None:
 def test_a_crashed_localizer_is_restarted_and_resumes() -> None:
     # Not in the quick set (sim/faults.py QUICK: its re-lock depends on zenoh-ext delivering the
     # driver's history first); restart, resume, enclosure and bounded memory always hold.
-    from tileloc.sim.faults import run_crashes
+    from tileloc.sim.faults import run_suite
 
-    crash = run_crashes(True).as_dict()
+    (crash,) = run_suite(["process_crashes"], quick=True)["scenarios"]
     assert "resumed 1x" in crash["note"] or "resumed 2x" in crash["note"]
     assert crash["enclosure_rate"] == 1.0
     mem = crash["peak_memory_mb"]
