@@ -13,8 +13,8 @@ Why it is built this way:
   framed here (profile helpers) and answers matched by index/subindex, several in flight.
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
-  deadman hold (`can.deadman_s` − a 50 ms margin for the tick and the bus, so zeros reach the bus
-  within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
+  deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
+  zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
   Zeros keep being sent every cycle, which also feeds the controllers' own command watchdog.
 - Readings are stamped with the bus's receive time (socketcan: the kernel's, on the same clock as
   the node), not with the drain that finds them: a tick held up by a flood of commands or the
@@ -54,7 +54,9 @@ from tileloc.runtime.messages import Compass, Estop, Odometry, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
 
 NS = 1_000_000_000
-DEADMAN_MARGIN_S = 0.05  # deadman hold = deadman_s − this: room for one tick and the bus
+# deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
+# (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
+DEADMAN_MARGIN_S = 0.08
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
 ERRORS_BEFORE_REOPEN = 5  # consecutive send/receive failures before the bus is closed and reopened
