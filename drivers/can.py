@@ -219,6 +219,9 @@ class CanNode(Node):
             if self.bus is None:
                 self._update_health(now)
                 return
+        if self._moving and not self._active(now):
+            # The deadman expired: zeros go out before the drain, which a backlog can make long.
+            self._send_commands(now)
         # How much later than its period this drain comes: an SBG frame it finds without a usable
         # receive time was sent up to that much before the usual age `compass.latency_s` allows
         # for; `_on_euler` then widens the heading's accuracy by the turn over it.

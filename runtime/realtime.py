@@ -175,6 +175,9 @@ async def run_node(
                 if handled % 64 == 0:
                     await asyncio.sleep(0)  # let ticks and health run under a flood
 
+    tick_hz = host.node.tick_hz  # an instance may set its rate from config
+    tick_late_s = [0.0]  # the worst tick lateness this health period: health shows a starved node
+
     async def ticker(period_s: float) -> None:
         next_t = loop.time()
         while True:
@@ -184,17 +187,20 @@ async def run_node(
                 next_t = loop.time()
                 delay = 0.0
             await asyncio.sleep(max(delay, 0.0))
+            tick_late_s[0] = max(tick_late_s[0], loop.time() - next_t)
             host.tick()
 
     async def health() -> None:
         while True:
+            if tick_hz:
+                host.node.ctx.set_detail("tick_late_ms", round(tick_late_s[0] * 1e3, 1))
+                tick_late_s[0] = 0.0
             host.publish_health()
             sd_notify("WATCHDOG=1")
             await asyncio.sleep(1.0)
 
     tasks.append(asyncio.create_task(dispatch()))
     tasks.append(asyncio.create_task(health()))
-    tick_hz = host.node.tick_hz  # an instance may set its rate from config
     if tick_hz:
         tasks.append(asyncio.create_task(ticker(1.0 / tick_hz)))
     background = getattr(host.node, "background", None)

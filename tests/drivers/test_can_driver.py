@@ -89,6 +89,27 @@ def test_deadman_stops_within_250_ms_of_the_last_command(rig: Rig) -> None:
     assert rig.detail("deadman") == 1
 
 
+def test_deadman_zeros_go_out_before_a_backlog_is_drained(rig: Rig) -> None:
+    # A late tick finds hundreds of frames waiting; the stop must not wait for them to be read.
+    rig.frames()
+    rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns, left_m_s=0.4, right_m_s=0.4))
+    rig.tick(4)
+    assert any(commands(rig.frames()).values())
+    for _ in range(300):
+        rig.send(0x7FF, b"\x00")  # foreign frames: read, counted, dropped
+    on_bus_at_drain: list[dict[tuple[int, int], int]] = []
+    drain = rig.node._drain
+
+    def drain_after_looking(now: int) -> None:
+        on_bus_at_drain.append(commands(rig.frames()))
+        drain(now)
+
+    rig.node._drain = drain_after_looking  # type: ignore[method-assign]
+    rig.tick(dt_ms=300.0)  # past the deadman, and late
+    assert on_bus_at_drain[0] and set(on_bus_at_drain[0].values()) == {0} and len(on_bus_at_drain[0]) == 4
+    assert rig.detail("foreign_frames") == 300
+
+
 def test_a_stale_command_is_not_obeyed(rig: Rig) -> None:
     rig.frames()
     rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns - 300 * MS, left_m_s=0.4, right_m_s=0.4))

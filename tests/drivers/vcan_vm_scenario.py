@@ -28,13 +28,16 @@ from tileloc.runtime.messages import Compass, Estop, Health, Odometry, WheelComm
 from tileloc.runtime.zenoh_session import ZenohBus, open_session
 
 RID = "vmtest"
-# Software-emulated CPUs are ~20x slower than the host: halve the bus rates (same protocol and
-# logic; the deadman bound is unchanged) so the guest keeps up.
+# Software-emulated CPUs are ~20x slower than the host: a quarter of the bus rates (same protocol
+# and logic; the deadman bound is unchanged) so the guest keeps up. At half the rates, the driver,
+# the emulator and this script used 1.8 of the guest's 2 CPUs, and under load on the host the
+# driver's ticks ran up to 98 ms late: a deadman measured on a starved machine, not the driver.
 OVERRIDES = [
     f"robot.id={RID}", "can.interface=socketcan", "can.channel=vcan0",
-    "can.rate_hz=50", "can.poll_hz=100", "odometry.rate_hz=25", "compass.rate_hz=25",
+    "can.rate_hz=25", "can.poll_hz=100", "odometry.rate_hz=10", "compass.rate_hz=10",
 ]  # fmt: skip
 PY = sys.executable
+NICE = 10
 T0 = time.time()
 
 
@@ -43,7 +46,11 @@ def log(text: str) -> None:
 
 
 class Sniffer(threading.Thread):
-    """Every frame on vcan0 with its kernel timestamp; reopens itself when the link goes down."""
+    """Every SDO request on vcan0 with its kernel timestamp; reopens itself when the link goes down.
+
+    The kernel filters the rest (answers, SBG frames): this guest's two emulated CPUs are the
+    scarcest thing in the test, and a late driver tick shows up as a late deadman.
+    """
 
     def __init__(self) -> None:
         super().__init__(daemon=True)
@@ -55,7 +62,8 @@ class Sniffer(threading.Thread):
         while not self.stop.is_set():
             try:
                 if bus is None:
-                    bus = can.Bus(interface="socketcan", channel="vcan0")
+                    sdo_requests = [{"can_id": 0x600, "can_mask": 0x780, "extended": False}]
+                    bus = can.Bus(interface="socketcan", channel="vcan0", can_filters=sdo_requests)
                 m = bus.recv(0.1)
                 if m is not None:
                     self.frames.append((m.timestamp, m.arbitration_id, bytes(m.data), m.is_error_frame))
@@ -77,6 +85,15 @@ class Sniffer(threading.Thread):
         return out
 
 
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used: where the guest's two emulated CPUs go."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main() -> int:
     config = load_config(overrides=OVERRIDES)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -87,12 +104,16 @@ def main() -> int:
     sniffer = Sniffer()
     sniffer.start()
     procs["router"] = subprocess.Popen([*cli, "router", *sets], env=env, stdout=subprocess.DEVNULL)
+    # The emulator and this script run niced: on the robot the devices have their own CPUs and
+    # nothing measures, so here they yield the guest's CPUs to the driver under test. Neither
+    # moves a measurement: the sniffer reads kernel stamps, the deadman counts from the stamp.
     procs["emulator"] = subprocess.Popen(
         [PY, "-m", "tileloc.sim.can_emulator", "--interface", "socketcan", "--channel", "vcan0",
          "--control-stdin", *sets],
-        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(NICE),
     )  # fmt: skip
     procs["can"] = subprocess.Popen([*cli, "run", "can", *sets], env=env)
+    os.nice(NICE)
     log("processes started; waiting for the router")
     bus = ZenohBus(open_session(config.zenoh, None, 300.0))  # TCG under load: python starts slowly
     inbox: queue.Queue[tuple[float, str, Any]] = queue.Queue()
@@ -116,8 +137,9 @@ def main() -> int:
                     WheelCommand(stamp_ns=time.time_ns(), left_m_s=cmd[0], right_m_s=cmd[1]),
                 )
                 next_cmd += 0.05
+            wake = min(end, next_cmd) if cmd is not None else end  # sleep until then: CPU is scarce
             try:
-                seen.append(inbox.get(timeout=0.01))
+                seen.append(inbox.get(timeout=max(wake - time.time(), 0.0)))
             except queue.Empty:
                 pass
         return last
@@ -143,6 +165,8 @@ def main() -> int:
 
         # 1. Drive: commands on the bus, speeds and compass back.
         t = time.time()
+        pids = {name: p.pid for name, p in procs.items()} | {"scenario": os.getpid()}
+        cpu0 = {name: cpu_s(pid) for name, pid in pids.items()}
         last = pump(12.0, (0.3, 0.3))
         cmds = [c for c in sniffer.motor_commands(t) if c[3] != 0]
         result["drive_commands"] = sorted({(n, s, v) for _, n, s, v in cmds})
@@ -150,6 +174,9 @@ def main() -> int:
         result["odometry_n"] = len(odo)
         result["odometry_last"] = [odo[-1].v_left_m_s, odo[-1].v_right_m_s] if odo else None
         result["compass_n"] = len(since("sensors/compass", t))
+        took = time.time() - t
+        result["drive_cpu"] = {n: round((cpu_s(pid) - cpu0[n]) / took, 2) for n, pid in pids.items()}
+        log(f"CPU share while driving (1.0 = one emulated CPU): {result['drive_cpu']}")
         log(f"drive: {len(cmds)} command frames, {len(odo)} odometry, {result['compass_n']} compass")
 
         # 2. Deadman: commands stop; zeros must be on the bus within 250 ms.
@@ -160,7 +187,11 @@ def main() -> int:
                 zeros.setdefault((n, s), ts)
         result["deadman_channels"] = len(zeros)
         result["deadman_latency_s"] = round(max(zeros.values()) - last, 4) if zeros else None
+        result["tick_late_ms"] = max(
+            (h.detail.get("tick_late_ms", 0.0) for h in health_since(t)), default=None
+        )
         log(f"deadman latency {result['deadman_latency_s']} s over {len(zeros)} channels")
+        log(f"driver ticks late by up to {result['tick_late_ms']} ms while driving")
 
         # 3. A silent controller, then error frames and corrupted payloads, from the emulator.
         fault("silent=back")
