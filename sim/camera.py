@@ -72,4 +72,4 @@ class SimCamera:
         if blur_px > 1.0:
             fx = replace(fx, motion_blur_px=blur_px, motion_angle_rad=0.0 if speed_m_s >= 0 else np.pi)
         pose = (x_m / self.size_m, y_m / self.size_m, heading_rad)
-        return self.renderer.render(pose, fx, self._rng)
+        return self.renderer.render(pose, fx, self._rng, defocus_in_texture=True)

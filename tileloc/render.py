@@ -241,6 +241,9 @@ class FloorRenderer:
         self._dv = (np.arange(h, dtype=np.float32) - cy)[:, None]
         self._r2 = None
         self._gains: OrderedDict[tuple[float, ...], np.ndarray] = OrderedDict()
+        # The texture blurred per defocus σ, for render(defocus_in_texture=True) (the simulator).
+        self._defocused: OrderedDict[float, np.ndarray] = OrderedDict()
+        self._texels_per_px = self._similarity_scale()
 
     # -- geometry ----------------------------------------------------------------------------------
     def robot_maps(self, tilt_rad: float = 0.0, tilt_axis_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -261,8 +264,9 @@ class FloorRenderer:
             self._maps.popitem(last=False)
         return maps
 
-    def _sample(self, pose: Pose, effects: Effects) -> np.ndarray:
+    def _sample(self, pose: Pose, effects: Effects, texture: np.ndarray | None = None) -> np.ndarray:
         cam = self.camera
+        texture = self.texture if texture is None else texture
         x1, x2, x3 = (float(c) for c in pose)
         p = float(self.texels_per_tile)
         n = self.period_tiles
@@ -281,23 +285,38 @@ class FloorRenderer:
             m *= p
             m[:, 2] += self._pad
             return cv2.warpAffine(
-                self.texture, m, size, flags=flags | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT
+                texture, m, size, flags=flags | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT
             )
         a1, a2 = self.robot_maps(effects.tilt_rad, effects.tilt_axis_rad)
         t1 = (x1 % n) * p + self._pad
         t2 = (x2 % n) * p + self._pad
         map_x = cv2.addWeighted(a1, p * c3, a2, -p * s3, t1)
         map_y = cv2.addWeighted(a1, p * s3, a2, p * c3, t2)
-        return cv2.remap(self.texture, map_x, map_y, flags, borderMode=cv2.BORDER_REFLECT)
+        return cv2.remap(texture, map_x, map_y, flags, borderMode=cv2.BORDER_REFLECT)
 
     # -- the frame ---------------------------------------------------------------------------------
     def render(
-        self, pose: Pose, effects: Effects | None = None, rng: np.random.Generator | None = None
+        self,
+        pose: Pose,
+        effects: Effects | None = None,
+        rng: np.random.Generator | None = None,
+        defocus_in_texture: bool = False,
     ) -> np.ndarray:
-        """The HxW uint8 grey image seen from `pose` (see the module docstring for the order)."""
+        """The HxW uint8 grey image seen from `pose` (see the module docstring for the order).
+
+        `defocus_in_texture`: a camera that renders many frames with one defocus (the simulator's)
+        warps a pre-blurred texture instead of blurring each frame (_defocused_texture).
+        """
         fx = effects or Effects()
-        img = self._sample(pose, fx)
         gain = self._light(fx)
+        defocused = self._defocused_texture(fx) if defocus_in_texture and gain is None else None
+        if defocused is not None:
+            # Defocus already in the texture: the warp gives the blurred frame, as float32.
+            f = self._sample(pose, fx, defocused)
+            if fx.motion_blur_px > 1.0:
+                f = cv2.filter2D(f, -1, self._motion_kernel(fx), borderType=cv2.BORDER_REFLECT)
+            return self._expose(f, fx, rng)
+        img = self._sample(pose, fx)
         blur = fx.blur_sigma_px > 0 or fx.motion_blur_px > 0
         needs_float = gain is not None or fx.exposure != 1.0 or fx.noise_sigma > 0
         if not needs_float:
@@ -315,6 +334,10 @@ class FloorRenderer:
                 f *= gain
             if blur:
                 f = self._blur(f, fx)
+        return self._expose(f, fx, rng)
+
+    def _expose(self, f: np.ndarray, fx: Effects, rng: np.random.Generator | None) -> np.ndarray:
+        """The float32 optical image → the recorded uint8 frame: exposure, noise, JPEG."""
         if fx.exposure != 1.0:
             f *= np.float32(fx.exposure)
         if fx.noise_sigma > 0:
@@ -325,6 +348,43 @@ class FloorRenderer:
         else:
             img = cv2.add(f, 0.0, dtype=cv2.CV_8U)
         return _jpeg(img, fx.jpeg_quality)
+
+    def _defocused_texture(self, fx: Effects) -> np.ndarray | None:
+        """The texture blurred by the frame's defocus, when that may stand for blurring the frame.
+
+        A Gaussian blur commutes with a warp that is a similarity (rotation, uniform scale): blur
+        the texture by σ·texels per pixel once and every frame's warp yields the defocused frame,
+        instead of a 2-D filter per frame (0.45 of the default sim camera's 1.2 ms). Only for an
+        affine pinhole camera with square pixels and no tilt; cached per σ (the simulator's
+        camera has one). Against the per-frame blur (default sim camera, no noise): 0.38 grey
+        level rms inside the frame, at most 6 on grout edges (blur then interpolate, not the
+        reverse), against a sensor noise of 3; at the frame's edge the texture's blur sees past
+        it, as a lens does, where the per-frame blur reflects the frame.
+        """
+        sigma = fx.blur_sigma_px
+        if sigma <= 0 or fx.tilt_rad or not self._texels_per_px:
+            return None
+        blurred = self._defocused.get(sigma)
+        if blurred is None:
+            # The pad reaches past the frame by more than the kernel: the border rule never shows.
+            sigma_tex = sigma * self._texels_per_px
+            ksize = int(round(sigma_tex * 8 + 1)) | 1
+            k = cv2.getGaussianKernel(ksize, sigma_tex, cv2.CV_32F)
+            blurred = cv2.sepFilter2D(self.texture, cv2.CV_32F, k, k, borderType=cv2.BORDER_REFLECT)
+            self._defocused[sigma] = blurred
+            if len(self._defocused) > 2:
+                self._defocused.popitem(last=False)
+        return blurred
+
+    def _similarity_scale(self) -> float:
+        """Texels per pixel when pixel → texture is a similarity (square pixels, affine), else 0."""
+        cam = self.camera
+        if not cam.is_pinhole_affine:
+            return 0.0
+        sv = np.linalg.svd(np.asarray(cam.camera_affine())[:, :2], compute_uv=False)
+        if abs(sv[0] - sv[1]) > 1e-9 * sv[0]:
+            return 0.0
+        return float(sv[0]) * self.texels_per_tile
 
     def _light(self, fx: Effects) -> np.ndarray | None:
         """Lighting gradient × vignetting × shadow, as one float32 gain image (None if all off)."""

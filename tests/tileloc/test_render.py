@@ -224,3 +224,27 @@ def test_one_pass_noise_and_quantisation_equal_add_clip_round() -> None:
         want = cv2.convertScaleAbs(np.clip(f, 0, 255))
         assert np.array_equal(got, want)
         assert (got == 0).any() and (got == 255).any()
+
+
+def test_defocus_in_the_texture_matches_blurring_each_frame() -> None:
+    """The simulator's pre-blurred texture gives the per-frame defocus, and only where it may."""
+    cam = CameraModel(width=160, height=120, px_per_tile=40.0)
+    fx = Effects(blur_sigma_px=1.2)
+    r = FloorRenderer(cam, FLOOR)
+    for k in range(6):
+        pose = (0.37 * k, 0.11 * k, 0.5 * k)
+        per_frame = r.render(pose, fx).astype(np.float32)
+        baked = r.render(pose, fx, defocus_in_texture=True).astype(np.float32)
+        inner = np.abs(per_frame - baked)[4:-4, 4:-4]  # the frame's edge: reflected vs seen
+        assert np.sqrt(np.mean(inner**2)) < 1.0 and inner.max() <= 12
+        assert not np.array_equal(per_frame, baked)  # it did take the other path
+    assert list(r._defocused) == [1.2]
+    # Same arguments, same frame, whatever was rendered before (the fast mode's bit-for-bit runs).
+    again = FloorRenderer(cam, FLOOR).render((0.3, 0.2, 0.1), fx, defocus_in_texture=True)
+    assert np.array_equal(again, r.render((0.3, 0.2, 0.1), fx, defocus_in_texture=True))
+    # Non-square pixels: a blur in the frame is no blur in the texture; the per-frame path stays.
+    wide = FloorRenderer(replace(cam, fx=160.0, fy=120.0), FLOOR)
+    assert np.array_equal(
+        wide.render((0.3, 0.2, 0.1), fx, defocus_in_texture=True), wide.render((0.3, 0.2, 0.1), fx)
+    )
+    assert not wide._defocused
