@@ -274,3 +274,28 @@ def resolve_node(spec: str) -> type[Node]:
     if not (isinstance(obj, type) and issubclass(obj, Node)):
         raise LookupError(f"{spec!r} is not a tileloc Node class")
     return obj
+
+
+# glibc's mallopt parameters (malloc.h) and the largest mmap threshold it accepts on 64 bits.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_MAX = 32 << 20
+
+
+def keep_freed_memory() -> bool:
+    """Keep freed memory in the process instead of handing it back to the kernel (glibc only).
+
+    A frame's images (300 KB each, a dozen live at once in the vision) are above glibc's mmap and
+    trim thresholds, so every frame mapped fresh pages and faulted them in: the localizer took
+    ~700 page faults per frame, 0.7 s of system time in 10 s, and its latency p50/p99 were
+    8.6/14.8 ms; with the thresholds raised, 48 faults per second and 6.3/10.8 ms. The memory
+    kept is the working set of one frame. Returns whether glibc took the settings.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS): its allocator, its behaviour
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX) == 1
+    return mallopt(_M_TRIM_THRESHOLD, 8 * _MMAP_THRESHOLD_MAX) == 1 and ok

@@ -21,7 +21,7 @@ from typing import Any
 
 from tileloc.runtime.config import Config
 from tileloc.runtime.keys import key
-from tileloc.runtime.node import Input, Node, NodeHost
+from tileloc.runtime.node import Input, Node, NodeHost, keep_freed_memory
 from tileloc.runtime.zenoh_session import ZenohBus, open_session
 
 log = logging.getLogger("tileloc.run")
@@ -232,6 +232,7 @@ async def run_node(
 
 def run_node_process(node_cls: type[Node], config: Config, name: str | None = None) -> int:
     """`tileloc run NODE`: one node, one process, until SIGINT/SIGTERM."""
+    keep_freed_memory()
 
     async def main() -> None:
         stop = asyncio.Event()

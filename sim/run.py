@@ -26,7 +26,7 @@ from tileloc.runtime.config import Config
 from tileloc.runtime.keys import KEYS, key
 from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
-from tileloc.runtime.node import Node, resolve_node
+from tileloc.runtime.node import Node, keep_freed_memory, resolve_node
 from tileloc.runtime.recording import McapWriter, key_path
 from tileloc.sim.canbus import lockstep_clock
 from tileloc.sim.nodes import NS, SimNode, attach_lockstep
@@ -141,6 +141,7 @@ def run_fast(
     names: list[Any] | None = None,
 ) -> FastResult:
     """Run `sim.duration_s` of simulated time in one process, deterministically for `sim.seed`."""
+    keep_freed_memory()
     notes: list[str] = []
     if names is None:
         names, notes = node_set(config)
