@@ -8,6 +8,7 @@ loop, so memory stays bounded whatever the input rate and the newest sensor valu
 from __future__ import annotations
 
 import asyncio
+import gc
 import inspect
 import logging
 import os
@@ -156,6 +157,11 @@ async def run_node(
         )
 
     host.start()
+    # Everything built so far (modules, the node's tables and caches) lives as long as the process:
+    # out of the collector's sight, a full collection no longer walks it. Measured in the
+    # localizer: two full collections in 30 s took 56 and 77 ms, a frame's latency each.
+    gc.collect()
+    gc.freeze()
     if host.node.realtime_priority:
         sched = realtime_priority(host.node.realtime_priority)
         host.node.ctx.set_detail("sched", sched)

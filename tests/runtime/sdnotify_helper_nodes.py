@@ -31,3 +31,15 @@ class HangOnceNode(Node):
         if marker and os.path.exists(marker):
             os.remove(marker)
             time.sleep(3600)  # a hung handler: no health, no WATCHDOG=1 from here on
+
+
+class ProcessFactsNode(Node):
+    """Reports what the runtime did to its process: how many objects it froze out of the collector."""
+
+    name = "facts"
+    tick_hz = 5.0
+
+    def tick(self) -> None:
+        import gc
+
+        self.ctx.set_detail("gc_frozen", gc.get_freeze_count())

@@ -40,3 +40,49 @@ def test_realtime_priority_reaches_every_thread_or_says_why_not() -> None:
         assert threads == f"[({os.SCHED_FIFO}, 7)]"  # both threads, not just the caller
     else:  # without CAP_SYS_NICE: refused, named, and nothing changed
         assert said.startswith("normal (fifo:7 refused:") and threads == f"[({os.SCHED_OTHER}, 0)]"
+
+
+def test_a_node_process_freezes_its_start_up_objects_out_of_the_collector(tmp_path) -> None:
+    # A full collection walked every module and table built at start: 56 and 77 ms pauses in
+    # the localizer. `tileloc run` freezes them once the node has started.
+    import os
+    import socket
+    import subprocess
+    import sys
+    import threading
+    from pathlib import Path
+
+    from tileloc.runtime.config import ZenohConfig
+    from tileloc.runtime.messages import Health, decode
+    from tileloc.runtime.zenoh_session import open_session
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")]))
+    zen = [f"--set=zenoh.router_listen=[tcp/127.0.0.1:{port}]", f"--set=zenoh.connect=[tcp/127.0.0.1:{port}]"]
+    cli = [sys.executable, "-m", "tileloc.runtime.cli"]
+    router = subprocess.Popen([*cli, "router", *zen], env=env, stdout=subprocess.DEVNULL)
+    node = subprocess.Popen(
+        [*cli, "run", "sdnotify_helper_nodes:ProcessFactsNode", *zen, f"--set=robot.id=gc{port}"], env=env
+    )
+    seen: list[Health] = []
+    got = threading.Event()
+
+    def on_health(sample) -> None:  # type: ignore[no-untyped-def]
+        seen.append(decode(sample.payload.to_bytes(), Health))
+        if "gc_frozen" in seen[-1].detail:
+            got.set()
+
+    session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]), None, 30.0)
+    try:
+        sub = session.declare_subscriber(f"tileloc/gc{port}/health/facts", on_health)
+        assert got.wait(60), seen
+        assert seen[-1].detail["gc_frozen"] > 1000  # the interpreter's, numpy's, zenoh's, the node's
+        sub.undeclare()
+    finally:
+        session.close()
+        for p in (node, router):
+            p.terminate()
+            p.wait(15)
