@@ -354,7 +354,7 @@ class FloorRenderer:
 
         A Gaussian blur commutes with a warp that is a similarity (rotation, uniform scale): blur
         the texture by σ·texels per pixel once and every frame's warp yields the defocused frame,
-        instead of a 2-D filter per frame (0.45 of the default sim camera's 1.2 ms). Only for an
+        instead of a 2-D filter per frame (0.45 ms of the default sim camera's 1.2). Only for an
         affine pinhole camera with square pixels and no tilt; cached per σ (the simulator's
         camera has one). Against the per-frame blur (default sim camera, no noise): 0.38 grey
         level rms inside the frame, at most 6 on grout edges (blur then interpolate, not the
