@@ -221,7 +221,7 @@ class CanNode(Node):
                 return
         if self._moving and not self._active(now):
             # The deadman expired: zeros go out before the drain, which a backlog can make long.
-            self._send_commands(now)
+            self._command_cycle(now)
         # How much later than its period this drain comes: an SBG frame it finds without a usable
         # receive time was sent up to that much before the usual age `compass.latency_s` allows
         # for; `_on_euler` then widens the heading's accuracy by the turn over it.
@@ -238,8 +238,7 @@ class CanNode(Node):
         moving = self._active(now)
         if now >= self._next_cmd_ns or (self._moving and not moving):
             # A stop (deadman expiry) goes out at once, not at the next cycle.
-            self._send_commands(now)
-            self._next_cmd_ns = max(self._next_cmd_ns + self._cmd_period_ns, now + 1)
+            self._command_cycle(now)
         if now >= self._next_fb_ns:
             self._query_speeds(now)
             self._next_fb_ns = max(self._next_fb_ns + self._fb_period_ns, now + 1)
@@ -252,6 +251,11 @@ class CanNode(Node):
                 if k.release_pending and (self.profile.roboteq.release_index, 0) not in k.pending:
                     self._send_sdo(k, self.profile.roboteq.release_index, 0, b"\x01", now)
         self._update_health(now)
+
+    def _command_cycle(self, now: int) -> None:
+        """This cycle's commands, once: the next cycle is due a period later."""
+        self._send_commands(now)
+        self._next_cmd_ns = max(self._next_cmd_ns + self._cmd_period_ns, now + 1)
 
     def _clock_stepped_back(self, now: int) -> None:
         """Re-anchor every time the cycle keeps on the new time base (the clock stepped back).

@@ -114,7 +114,7 @@ class LocalizerConfig(Section):
     predict_period_s: Pos = 0.1
     # Real time: the localizer's process runs SCHED_FIFO at this priority (1-99; 0: the normal
     # scheduler), so the frame → estimate chain is not preempted by the other nodes (30 s sims at
-    # 10: latency p99 11.2-15.9 ms against 17.6). Off by default: on two shared cores it also held
+    # 10: latency p99 7.8-11.4 ms against 9.8-20.5). Off by default: on two shared cores it also held
     # up the odometry backlog after a link loss. Needs CAP_SYS_NICE or LimitRTPRIO; refused, it
     # says so in health detail `sched`.
     realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)] = 0

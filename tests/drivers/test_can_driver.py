@@ -108,6 +108,7 @@ def test_deadman_zeros_go_out_before_a_backlog_is_drained(rig: Rig) -> None:
     rig.tick(dt_ms=300.0)  # past the deadman, and late
     assert on_bus_at_drain[0] and set(on_bus_at_drain[0].values()) == {0} and len(on_bus_at_drain[0]) == 4
     assert rig.detail("foreign_frames") == 300
+    assert not commands(rig.frames())  # once per cycle: the tick's later command step sent no more
 
 
 def test_a_stale_command_is_not_obeyed(rig: Rig) -> None:
