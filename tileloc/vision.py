@@ -31,6 +31,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from tileloc import vision_kernels as kernels
 from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
 
 HALF_PI = math.pi / 2.0
@@ -309,6 +310,8 @@ class TileObserver:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(self.METHODS)}")
         self.camera = camera
         self.method = method
+        if method == "primary":
+            kernels.warm_up()
         self.bound_scale = float(bound_scale)
         s = camera.px_per_tile
         self._step = max(1, int(s // _MIN_WORK_PERIOD_PX))
@@ -375,25 +378,13 @@ class TileObserver:
         if spread < 2.0 or mean < 8.0 or mean > 247.0:
             return None  # blank, black or saturated
         jf = self._mask_shading_edges(work)
-        shaded = float(np.count_nonzero(np.isnan(jf))) / jf.size  # only shadow edges are NaN here
         # 1. Orientation mod π/2: Σ (gu + i·gv)⁴/|g|² has argument 4·θ for both line families
         #    (weight |g|²: |g|⁴ lets a few aliased strong edges dominate). Scharr derivatives: far
         #    more isotropic than Sobel once angles are multiplied by 4. Needs to be within ~1°
         #    only: the fold measures the residual rotation (and a second pass follows if not).
         #    Every other gradient sample suffices (computed at working resolution: no aliasing).
-        gu = np.ascontiguousarray(cv2.Scharr(jf, cv2.CV_32F, 1, 0)[::2, ::2])
-        gv = np.ascontiguousarray(cv2.Scharr(jf, cv2.CV_32F, 0, 1)[::2, ::2])
-        cv2.patchNaNs(gu, 0.0)
-        cv2.patchNaNs(gv, 0.0)
-        guu = cv2.multiply(gu, gu)
-        gvv = cv2.multiply(gv, gv)
-        a = cv2.subtract(guu, gvv)
-        b = cv2.multiply(gu, gv, scale=2.0)
-        inv = 1.0 / (cv2.add(guu, gvv) + np.float32(1e-3))
-        ai = cv2.multiply(a, inv)
-        re4 = float(ai.ravel() @ a.ravel() - (b * inv).ravel() @ b.ravel())
-        im4 = 2.0 * float(ai.ravel() @ b.ravel())
-        e4 = float(guu.sum() + gvv.sum())
+        re4, im4, e4, nan_px = (float(v) for v in kernels.orientation_sums(jf))
+        shaded = nan_px / jf.size  # only shadow edges are NaN here
         if e4 <= 0:
             return None
         coherence = math.hypot(re4, im4) / e4
@@ -440,25 +431,16 @@ class TileObserver:
         # 3. Directional gradient energy: family 1 lines (constant q1) only have d/dq1, family 2 d/dq2.
         g1 = cv2.Sobel(rot, cv2.CV_32F, 0, 1, ksize=3)
         g2 = cv2.Sobel(rot, cv2.CV_32F, 1, 0, ksize=3)
-        valid = cv2.bitwise_and(cv2.compare(g1, g1, cv2.CMP_EQ), cv2.compare(g2, g2, cv2.CMP_EQ))
-        mask = valid.astype(np.float32)  # 0 or 255
-        e1 = cv2.multiply(g1, g1)
-        e2 = cv2.multiply(g2, g2)
-        cv2.patchNaNs(e1, 0.0)
-        cv2.patchNaNs(e2, 0.0)
-        # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns. Per-row
-        #    (per-column) sums within each tangent band are matrix products with band indicators
-        #    (BLAS). Each family has its own layout (see _family_edges): a block must hold a whole
-        #    period along the fold but may be narrow across it, so a camera that sees only two or
-        #    three tiles along one axis still gives each family enough blocks.
+        # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns, one pass over
+        #    both derivative images (vision_kernels.fold_families). Each family has its own layout
+        #    (see _family_edges): a block must hold a whole period along the fold but may be narrow
+        #    across it, so a camera that sees only two or three tiles along one axis still gives
+        #    each family enough blocks.
         lay = _fold_layout(hr, wr, p)  # every index array of the fold: they depend on the size only
-        inv255 = np.float32(1.0 / 255.0)
-        fam1 = _fold_blocks(e1 @ lay.ind_c, (mask @ lay.ind_c) * inv255, lay.bins1, p)
-        fam2 = _fold_blocks(e2.T @ lay.ind_r, (mask.T @ lay.ind_r) * inv255, lay.bins2, p)
-        mom1 = _block_moments(valid, lay.moments1)
-        mom2 = mom1 if lay.moments2 is None else _block_moments(valid, lay.moments2)
-        fam1 += _moment_views(mom1, False)
-        fam2 += _moment_views(mom2, True)
+        fam1, fam2 = kernels.fold_families(
+            g1, g2, rc, cc, p, lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2,
+            lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
+        )  # fmt: skip
         return self._fit(fam1, fam2, theta0, coherence, spread, shaded)
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
@@ -579,75 +561,32 @@ class TileObserver:
         feature at q by q·(g·q)); block means of q and q² rather than block centres, so the
         intercepts are the phases at the principal point itself.
         """
-        p = float(self._period)
-        phase1, amp1, _, n1, t1, nn1, nt1, tt1 = (a.ravel() for a in fam1)
-        phase2, amp2, _, n2, t2, nn2, nt2, tt2 = (a.ravel() for a in fam2)
-        nb1, nb2 = int((amp1 > 0).sum()), int((amp2 > 0).sum())
-        if min(nb1, nb2) < _MIN_BLOCKS or nb1 + nb2 < _MIN_BLOCKS_TOTAL:
-            return None  # too little of the grid visible (occlusion, shadow) for the 7-parameter fit
-        w = np.concatenate([amp1**2, amp2**2])
-        if not np.all(np.isfinite(w)) or w.sum() <= 0:
-            return None
-        ref1 = _circ_mean(phase1, amp1**2)
-        ref2 = _circ_mean(phase2, amp2**2)
-        obs = np.concatenate([_wrap_half_arr(phase1 - ref1), _wrap_half_arr(phase2 - ref2)])
-        z1, o1 = np.zeros(phase1.size), np.ones(phase1.size)
-        z2, o2 = np.zeros(phase2.size), np.ones(phase2.size)
-        p2 = p * p
-        # family 1: normal q1 (n1), tangent q2 (t1); family 2: normal q2 (n2), tangent q1 (t2).
-        design = np.stack(
-            [
-                np.concatenate([o1, z2]),
-                np.concatenate([n1 / p, z2]),
-                np.concatenate([z1, o2]),
-                np.concatenate([z1, n2 / p]),
-                np.concatenate([-t1 / p, t2 / p]),
-                np.concatenate([-nn1 / p2, -nt2 / p2]),
-                np.concatenate([-nt1 / p2, -nn2 / p2]),
-            ],
-            axis=1,
+        fit = kernels.robust_fit(
+            fam1.reshape(8, -1), fam2.reshape(8, -1), float(self._period), _MIN_BLOCKS, _MIN_BLOCKS_TOTAL
         )
-        base = w / w.max()
-        weights = base
-        for _ in range(3):
-            normal = (design * weights[:, None]).T @ design
-            try:
-                sol = np.linalg.solve(normal, (design * weights[:, None]).T @ obs)
-            except np.linalg.LinAlgError:
-                return None
-            resid = obs - design @ sol
-            # Robust reweighting (Cauchy) against blocks spoiled by a shadow edge or a stain.
-            scale = max(_weighted_median(np.abs(resid), base) * 1.4826, 1e-4)
-            weights = base / (1.0 + (resid / (2.5 * scale)) ** 2)
-        normal = (design * weights[:, None]).T @ design
-        try:
-            cov_unit = np.linalg.inv(normal)
-        except np.linalg.LinAlgError:
-            return None
-        dof = max(obs.size - design.shape[1], 1)
-        sigma2 = float(np.sum(weights * resid**2) / dof)
-        se = np.sqrt(np.maximum(np.diag(cov_unit) * sigma2, 0.0))
-        y1 = wrap_half(ref1 + sol[0])
-        y2 = wrap_half(ref2 + sol[2])
-        delta = float(sol[4])  # rad: δ' was fitted per tile of q, i.e. δ itself
-        y3 = theta0 + delta
+        if fit[0] != 0:
+            return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
+        sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:])
+        y1 = wrap_half(sol0)
+        y2 = wrap_half(sol2)
+        y3 = theta0 + delta  # rad: δ' was fitted per tile of q, i.e. δ itself
         quality = {
             "coherence": coherence,
             "shaded_fraction": shaded,
             "contrast": spread,
-            "amplitude": float(np.sqrt(w.mean())),
-            "residual_tiles": float(np.sqrt(sigma2)),
-            "se1_tiles": float(se[0]),
-            "se2_tiles": float(se[2]),
-            "se3_rad": float(se[4]),
+            "amplitude": math.sqrt(w_mean),
+            "residual_tiles": math.sqrt(sigma2),
+            "se1_tiles": se1,
+            "se2_tiles": se2,
+            "se3_rad": se3,
             "heading_correction_rad": delta,
         }
-        bound = self._bound(se, quality)
+        bound = self._bound((se1, se2, se3), quality)
         if bound is None:
             return None
         return self._to_robot((y1, y2, y3), bound, quality), delta
 
-    def _bound(self, se: np.ndarray, quality: dict[str, float]) -> Vec3 | None:
+    def _bound(self, se: Vec3, quality: dict[str, float]) -> Vec3 | None:
         """Half-widths: K standard errors of the fit plus a floor for the model error.
 
         The standard errors come from the fit's own residuals (robust scale), so they grow with
@@ -664,10 +603,10 @@ class TileObserver:
         shade = _BOUND_SHADED_FACTOR if quality.get("shaded_fraction", 0.0) > 0.0 else 1.0
         k = _BOUND_K * self.bound_scale * shade
         floor_pos = _BOUND_FLOOR_PX / self.camera.px_per_tile * self.bound_scale
-        b1 = k * float(se[0]) + floor_pos
-        b2 = k * float(se[2]) + floor_pos
+        b1 = k * se[0] + floor_pos
+        b2 = k * se[1] + floor_pos
         k3 = _BOUND_K_HEADING * self.bound_scale * shade
-        b3 = k3 * float(se[4]) + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
+        b3 = k3 * se[2] + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
         quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
@@ -694,29 +633,26 @@ def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray
 
 
 @dataclass(frozen=True)
-class _FoldBins:
-    """Where each (row, tangent band) sum goes in a family's fold: its bin index, and the shape."""
-
-    idx: np.ndarray  # flat bin of every (row, tangent band)
-    n_fold: int  # fold bands
-    n_tan: int  # tangent bands
-
-
-@dataclass(frozen=True)
 class _FoldLayout:
     """Everything of one fold that depends only on the rotated frame's size (hr, wr) and P.
 
     Cached (`_fold_layout`): the size follows the heading, which moves little from frame to frame,
-    so the band edges, indicator matrices, fold bins and moment weights (a sixth of the vision's
-    time when rebuilt per frame) are computed once per size.
+    so the band edges and each row's and column's bins are computed once per size. Family 1's
+    blocks are (fold band of the row) × (tangent band of the column), family 2's (fold band of
+    the column) × (tangent band of the row); `same`: both are one 4×4 layout.
     """
 
-    ind_c: np.ndarray  # (wr, column bands) float32: family 1's tangent bands
-    ind_r: np.ndarray  # (hr, row bands) float32: family 2's tangent bands
-    bins1: _FoldBins
-    bins2: _FoldBins
-    moments1: tuple[np.ndarray, np.ndarray]  # (left, right) of _block_moments, family 1's blocks
-    moments2: tuple[np.ndarray, np.ndarray] | None  # family 2's, None when the layouts coincide
+    row_fold1: np.ndarray  # per row: family 1's fold band
+    row_phase1: np.ndarray  # per row: (row − rc) mod P
+    row_tan2: np.ndarray  # per row: family 2's tangent band
+    col_tan1: np.ndarray  # per column: family 1's tangent band
+    col_fold2: np.ndarray  # per column: family 2's fold band
+    col_phase2: np.ndarray  # per column: (column − cc) mod P
+    nf1: int
+    nt1: int
+    nf2: int
+    nt2: int
+    same: bool
 
 
 @lru_cache(maxsize=512)
@@ -724,134 +660,33 @@ def _fold_layout(hr: int, wr: int, p: int) -> _FoldLayout:
     rc, cc = (hr - 1) // 2, (wr - 1) // 2
     fold_r, tan_c = _family_edges(hr, wr, p)  # family 1: row bands (fold) × column bands
     fold_c, tan_r = _family_edges(wr, hr, p)  # family 2: column bands (fold) × row bands
-    same = np.array_equal(tan_r, fold_r) and np.array_equal(fold_c, tan_c)  # one 4×4 layout
+    rows, cols = np.arange(hr), np.arange(wr)
     lay = _FoldLayout(
-        ind_c=_indicator(tan_c),
-        ind_r=_indicator(tan_r),
-        bins1=_fold_bins(hr, fold_r, tan_c.size - 1, rc, p),
-        bins2=_fold_bins(wr, fold_c, tan_r.size - 1, cc, p),
-        moments1=_moment_weights((hr, wr), fold_r, tan_c, rc, cc),
-        moments2=None if same else _moment_weights((hr, wr), tan_r, fold_c, rc, cc),
+        row_fold1=_band_of(fold_r, rows),
+        row_phase1=(rows - rc) % p,
+        row_tan2=_band_of(tan_r, rows),
+        col_tan1=_band_of(tan_c, cols),
+        col_fold2=_band_of(fold_c, cols),
+        col_phase2=(cols - cc) % p,
+        nf1=fold_r.size - 1,
+        nt1=tan_c.size - 1,
+        nf2=fold_c.size - 1,
+        nt2=tan_r.size - 1,
+        same=bool(np.array_equal(tan_r, fold_r) and np.array_equal(fold_c, tan_c)),
     )
-    for a in (lay.ind_c, lay.ind_r, lay.bins1.idx, lay.bins2.idx, *lay.moments1, *(lay.moments2 or ())):
+    for a in (lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2, lay.col_phase2):
         a.flags.writeable = False  # shared by every frame of this size
     return lay
 
 
-def _fold_bins(rows_n: int, fold_edges: np.ndarray, tb: int, rc: int, p: int) -> _FoldBins:
-    """Bin index of every (row, tangent band): fold band × phase (row − rc mod P) × tangent band."""
-    nf = fold_edges.size - 1
-    rows = np.arange(rows_n)
-    band = np.clip(np.searchsorted(fold_edges, rows, side="right") - 1, 0, nf - 1)
-    idx = ((band * p + (rows - rc) % p)[:, None] * tb + np.arange(tb)[None, :]).ravel()
-    return _FoldBins(idx, nf, tb)
-
-
-def _fold_blocks(rowsum: np.ndarray, rowcnt: np.ndarray, bins: _FoldBins, p: int) -> tuple[np.ndarray, ...]:
-    """Fold per-row band sums modulo `p` into blocks; per block the local grid phase.
-
-    `rowsum`, `rowcnt`: (rows, tangent bands) sums of energy and of valid pixels of each row within
-    each tangent band; `bins` (from the fold band edges) cut the rows into fold bands. Returns
-    (phase in tiles, amplitude, pixel count), each (fold bands, tangent bands); amplitude is the
-    mean profile's fundamental × √pixels, i.e. proportional to the block's SNR. Dividing sums by
-    pixel counts per bin makes the fold exact for any block size (no leakage from the harmonics of
-    a thin line).
-    """
-    nf, tb = bins.n_fold, bins.n_tan
-    nbin = nf * p * tb
-    s = np.bincount(bins.idx, weights=rowsum.ravel(), minlength=nbin).reshape(nf, p, tb)
-    c = np.bincount(bins.idx, weights=rowcnt.ravel(), minlength=nbin).reshape(nf, p, tb)
-    count = c.sum(axis=1)
-    covered = (c > 0.5).sum(axis=1)
-    ok = (covered == p) & (count >= 4 * p)
-    prof = s / np.maximum(c, 1e-9)
-    f = np.einsum("rpc,p->rc", prof, _carrier(p))
-    phase = np.where(ok, np.angle(f) / (2 * math.pi), 0.0)
-    amp = np.where(ok, np.abs(f) / p * np.sqrt(count), 0.0)
-    return phase, amp, count
-
-
-def _indicator(edges: np.ndarray) -> np.ndarray:
-    """(n, bands) float32 matrix: 1 where index i lies in band b."""
-    idx = np.arange(edges[-1])
+def _band_of(edges: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The band (between consecutive `edges`) each index lies in, as int64."""
     band = np.searchsorted(edges, idx, side="right") - 1
-    return (band[:, None] == np.arange(edges.size - 1)[None, :]).astype(np.float32)
-
-
-_CARRIERS: dict[int, np.ndarray] = {}
-
-
-def _carrier(p: int) -> np.ndarray:
-    c = _CARRIERS.get(p)
-    if c is None:
-        c = _CARRIERS[p] = np.exp(-2j * np.pi * np.arange(p) / p)
-    return c
-
-
-def _moment_weights(
-    shape: tuple[int, int], row_edges: np.ndarray, col_edges: np.ndarray, rc: int, cc: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(left, right) with left @ (mask[::2, ::2] @ right) = `_block_moments` (see there)."""
-    br, bc = row_edges.size - 1, col_edges.size - 1
-    r_idx = np.arange(0, shape[0], 2)
-    c_idx = np.arange(0, shape[1], 2)
-    q_r = (r_idx - rc).astype(np.float64)
-    q_c = (c_idx - cc).astype(np.float64)
-    rb = np.searchsorted(row_edges, r_idx, side="right") - 1
-    cb = np.searchsorted(col_edges, c_idx, side="right") - 1
-    ind_r = (rb[None, :] == np.arange(br)[:, None]).astype(np.float64)  # (row bands, rows_s)
-    ind_c = (cb[:, None] == np.arange(bc)[None, :]).astype(np.float64)  # (cols_s, col bands)
-    right = np.concatenate([ind_c, ind_c * q_c[:, None], ind_c * (q_c * q_c)[:, None]], axis=1)
-    left = np.concatenate([ind_r, ind_r * q_r[None, :], ind_r * (q_r * q_r)[None, :]], axis=0)
-    return left, right
-
-
-def _block_moments(mask: np.ndarray, weights: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Σ mask·q_r^i·q_c^j per block (i, j ≤ 2), as a (3·row bands)×(3·col bands) matrix.
-
-    Computed on a 2× subsampled mask: these are smooth geometric quantities. `weights` from
-    `_moment_weights` (the block layout and the q powers).
-    """
-    left, right = weights
-    ms = mask[::2, ::2].astype(np.float64)  # a common scale (255) cancels in the moments' ratios
-    return left @ (ms @ right)
-
-
-def _moment_views(mom: np.ndarray, transpose: bool) -> tuple[np.ndarray, ...]:
-    """(E[q_n], E[q_t], E[q_n²], E[q_n·q_t], E[q_t²]) per block for one family.
-
-    Family 1 folds rows (normal = rows); family 2 (transpose=True) folds columns, its blocks indexed
-    [column band, row band].
-    """
-    br, bc = mom.shape[0] // 3, mom.shape[1] // 3
-
-    def blk(i: int, j: int) -> np.ndarray:  # Σ q_r^i q_c^j
-        m = mom[i * br : (i + 1) * br, j * bc : (j + 1) * bc]
-        return m.T if transpose else m
-
-    m0 = np.maximum(blk(0, 0), 1e-9)
-    if not transpose:
-        return blk(1, 0) / m0, blk(0, 1) / m0, blk(2, 0) / m0, blk(1, 1) / m0, blk(0, 2) / m0
-    return blk(0, 1) / m0, blk(1, 0) / m0, blk(0, 2) / m0, blk(1, 1) / m0, blk(2, 0) / m0
-
-
-def _circ_mean(phase_tiles: np.ndarray, weights: np.ndarray) -> float:
-    z = np.sum(weights * np.exp(2j * np.pi * phase_tiles))
-    return math.atan2(z.imag, z.real) / (2 * math.pi)
+    return np.clip(band, 0, edges.size - 2).astype(np.int64)
 
 
 def _wrap_half_arr(v: np.ndarray) -> np.ndarray:
     return (v + 0.5) % 1.0 - 0.5
-
-
-def _weighted_rms(r: np.ndarray, w: np.ndarray) -> float:
-    return float(np.sqrt(np.sum(w * r * r) / max(np.sum(w), 1e-30)))
-
-
-def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
-    order = np.argsort(v)
-    cw = np.cumsum(w[order])
-    return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
 # ==================================================================================================

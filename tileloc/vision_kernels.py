@@ -1,0 +1,476 @@
+"""The vision's inner loops, compiled (numba): the fold of the gradient energy and the robust fit.
+
+Why compiled: written with NumPy and OpenCV, steps 3–4 of the primary method were ~60 calls on
+small arrays a frame, each a few µs of dispatch, and each pass over the rotated frame a trip to
+memory. Run once every 33 ms in real time, after the other nodes had the core, every call and
+every array came in cold and the vision took twice its back-to-back time. Here the fold reads the
+two derivative images once and writes only the block sums, and the fit is one call. Same
+arithmetic as the array version it replaced (sums in float64): results agree to ~1e-9 tile.
+
+Compiled on first use and cached beside this file (`cache=True`): the first process after an
+install spends ~2 s compiling, later ones ~0.3 s loading. `warm_up()` does it on purpose, at a
+node's start rather than on its first frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def fold_families(
+    g1: np.ndarray,
+    g2: np.ndarray,
+    rc: int,
+    cc: int,
+    p: int,
+    row_fold1: np.ndarray,
+    row_phase1: np.ndarray,
+    row_tan2: np.ndarray,
+    col_tan1: np.ndarray,
+    col_fold2: np.ndarray,
+    col_phase2: np.ndarray,
+    nf1: int,
+    nt1: int,
+    nf2: int,
+    nt2: int,
+    same: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both families' blocks from the derivative images g1 = d/dq1, g2 = d/dq2 (NaN: no data).
+
+    Family 1 folds rows: a pixel's bin is (fold band of its row, (row − rc) mod P, tangent band of
+    its column), family 2 the same with rows and columns swapped. A pixel counts where both
+    derivatives are numbers; its energy g² enters wherever its own derivative is a number (as the
+    NaN-patched energy images did). The geometric moments Σ q_r^i·q_c^j (i, j ≤ 2) per block are
+    taken on every other row and column: smooth quantities. Returns two (8, fold bands, tangent
+    bands) arrays: phase (tiles), amplitude, pixel count, then for family 1 E[q1], E[q2], E[q1²],
+    E[q1·q2], E[q2²] and for family 2 E[q2], E[q1], E[q2²], E[q1·q2], E[q1²] (pixels).
+    """
+    hr, wr = g1.shape
+    s1 = np.zeros((nf1, p, nt1))
+    c1 = np.zeros((nf1, p, nt1))
+    # Family 2 bins by column: sums per (its tangent band, column) first, folded at the end.
+    s2c = np.zeros((nt2, wr))
+    c2c = np.zeros((nt2, wr))
+    # Moments per layout: [i, j, row band, column band]. Layout 1: row bands = family 1's fold
+    # bands, column bands = its tangent bands; layout 2: row bands = family 2's tangent bands,
+    # column bands = its fold bands. Per row first (Σ q_c^j per column band), then × q_r^i.
+    m1 = np.zeros((3, 3, nf1, nt1))
+    m2 = np.zeros((3, 3, nt2, nf2))
+    row1 = np.zeros((nt1, 3))
+    row2 = np.zeros((nf2, 3))
+    # Family 1's tangent bands are runs of columns: where each starts.
+    starts = np.zeros(nt1 + 1, dtype=np.int64)
+    for c in range(wr):
+        starts[col_tan1[c] + 1] = c + 1
+    for r in range(hr):
+        f1 = row_fold1[r]
+        ph1 = row_phase1[r]
+        t2 = row_tan2[r]
+        even_r = r % 2 == 0
+        if even_r:
+            row1[:, :] = 0.0
+            row2[:, :] = 0.0
+        for t1 in range(nt1):
+            sa = 0.0
+            ca = 0.0
+            for c in range(starts[t1], starts[t1 + 1]):
+                a = np.float64(g1[r, c])  # squared in float64, as summed
+                b = np.float64(g2[r, c])
+                a_ok = a == a
+                b_ok = b == b
+                if a_ok:
+                    sa += a * a
+                if b_ok:
+                    s2c[t2, c] += b * b
+                if a_ok and b_ok:
+                    ca += 1.0
+                    c2c[t2, c] += 1.0
+                    if even_r and c % 2 == 0:
+                        qc = float(c - cc)
+                        row1[t1, 0] += 1.0
+                        row1[t1, 1] += qc
+                        row1[t1, 2] += qc * qc
+                        f2 = col_fold2[c]
+                        row2[f2, 0] += 1.0
+                        row2[f2, 1] += qc
+                        row2[f2, 2] += qc * qc
+            s1[f1, ph1, t1] += sa
+            c1[f1, ph1, t1] += ca
+        if even_r:
+            qr = float(r - rc)
+            for i in range(3):
+                qi = qr**i
+                for j in range(3):
+                    for t1 in range(nt1):
+                        m1[i, j, f1, t1] += qi * row1[t1, j]
+                    if not same:
+                        for f2 in range(nf2):
+                            m2[i, j, t2, f2] += qi * row2[f2, j]
+    s2 = np.zeros((nf2, p, nt2))
+    c2 = np.zeros((nf2, p, nt2))
+    for t2 in range(nt2):
+        for c in range(wr):
+            s2[col_fold2[c], col_phase2[c], t2] += s2c[t2, c]
+            c2[col_fold2[c], col_phase2[c], t2] += c2c[t2, c]
+    out1 = _blocks(s1, c1, p)
+    out2 = _blocks(s2, c2, p)
+    for fb in range(nf1):
+        for tb in range(nt1):
+            m0 = max(m1[0, 0, fb, tb], 1e-9)
+            out1[3, fb, tb] = m1[1, 0, fb, tb] / m0  # E[q_n] (rows)
+            out1[4, fb, tb] = m1[0, 1, fb, tb] / m0  # E[q_t] (columns)
+            out1[5, fb, tb] = m1[2, 0, fb, tb] / m0
+            out1[6, fb, tb] = m1[1, 1, fb, tb] / m0
+            out1[7, fb, tb] = m1[0, 2, fb, tb] / m0
+    for fb in range(nf2):
+        for tb in range(nt2):
+            # Family 2's block (fold band fb = column band, tangent band tb = row band).
+            if same:
+                mm = m1[:, :, tb, fb]
+            else:
+                mm = m2[:, :, tb, fb]
+            m0 = max(mm[0, 0], 1e-9)
+            out2[3, fb, tb] = mm[0, 1] / m0  # E[q_n] (columns)
+            out2[4, fb, tb] = mm[1, 0] / m0  # E[q_t] (rows)
+            out2[5, fb, tb] = mm[0, 2] / m0
+            out2[6, fb, tb] = mm[1, 1] / m0
+            out2[7, fb, tb] = mm[2, 0] / m0
+    return out1, out2
+
+
+@njit(cache=True, nogil=True)
+def _reflect101(i: int, n: int) -> int:
+    """OpenCV's default border (BORDER_REFLECT_101): -1 → 1, n → n − 2."""
+    if i < 0:
+        return -i
+    if i >= n:
+        return 2 * n - 2 - i
+    return i
+
+
+@njit(cache=True, nogil=True)
+def orientation_sums(jf: np.ndarray) -> np.ndarray:
+    """[Re, Im, energy, NaN pixels] of Σ (gu + i·gv)⁴/|g|² over every other pixel and row.
+
+    gu, gv: Scharr derivatives (OpenCV's kernels and border), taken only where they are summed;
+    a derivative that sees a NaN counts as 0. The NaN count is over every pixel.
+    """
+    h, w = jf.shape
+    nan_px = 0
+    for r in range(h):
+        for c in range(w):
+            if jf[r, c] != jf[r, c]:
+                nan_px += 1
+    re4 = 0.0
+    im4 = 0.0
+    e4 = 0.0
+    for r in range(0, h, 2):
+        rm = _reflect101(r - 1, h)
+        rp = _reflect101(r + 1, h)
+        for c in range(0, w, 2):
+            cm = _reflect101(c - 1, w)
+            cp = _reflect101(c + 1, w)
+            gu = (
+                3.0 * (jf[rm, cp] - jf[rm, cm])
+                + 10.0 * (jf[r, cp] - jf[r, cm])
+                + 3.0 * (jf[rp, cp] - jf[rp, cm])
+            )
+            gv = (
+                3.0 * (jf[rp, cm] - jf[rm, cm])
+                + 10.0 * (jf[rp, c] - jf[rm, c])
+                + 3.0 * (jf[rp, cp] - jf[rm, cp])
+            )
+            if gu != gu:
+                gu = 0.0
+            if gv != gv:
+                gv = 0.0
+            guu = gu * gu
+            gvv = gv * gv
+            a = guu - gvv
+            b = 2.0 * gu * gv
+            inv = 1.0 / (guu + gvv + 1e-3)
+            re4 += (a * a - b * b) * inv
+            im4 += 2.0 * a * b * inv
+            e4 += guu + gvv
+    out = np.empty(4)
+    out[0] = re4
+    out[1] = im4
+    out[2] = e4
+    out[3] = nan_px
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
+    """Per block the mean profile's fundamental: phase (tiles) and amplitude × √pixels.
+
+    Sums divided by pixel counts per bin make the fold exact for any block size (no leakage from
+    the harmonics of a thin line). A block needs every phase bin covered and 4 pixels a bin.
+    """
+    nf, _, nt = s.shape
+    out = np.zeros((8, nf, nt))
+    for fb in range(nf):
+        for tb in range(nt):
+            count = 0.0
+            covered = 0
+            re = 0.0
+            im = 0.0
+            for k in range(p):
+                ck = c[fb, k, tb]
+                count += ck
+                if ck > 0.5:
+                    covered += 1
+                prof = s[fb, k, tb] / max(ck, 1e-9)
+                ang = -2.0 * math.pi * k / p
+                re += prof * math.cos(ang)
+                im += prof * math.sin(ang)
+            out[2, fb, tb] = count
+            if covered == p and count >= 4 * p:
+                out[0, fb, tb] = math.atan2(im, re) / (2.0 * math.pi)
+                out[1, fb, tb] = math.hypot(re, im) / p * math.sqrt(count)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def robust_fit(
+    f1: np.ndarray, f2: np.ndarray, p: float, min_blocks: int, min_blocks_total: int
+) -> np.ndarray:
+    """Weighted robust least squares of both families' block phases (see TileObserver._fit).
+
+    Returns [status, Y1, Y2, δ, se(Y1), se(Y2), se(δ), σ², Σw/n]: status 0 is a fit; 1: too few
+    blocks; 2: no usable weight; 3: singular normal equations.
+    """
+    out = np.zeros(9)
+    k1 = f1.shape[1]
+    k2 = f2.shape[1]
+    n = k1 + k2
+    nb1 = 0
+    nb2 = 0
+    for i in range(k1):
+        if f1[1, i] > 0:
+            nb1 += 1
+    for i in range(k2):
+        if f2[1, i] > 0:
+            nb2 += 1
+    if min(nb1, nb2) < min_blocks or nb1 + nb2 < min_blocks_total:
+        out[0] = 1
+        return out
+    w = np.empty(n)
+    for i in range(k1):
+        w[i] = f1[1, i] * f1[1, i]
+    for i in range(k2):
+        w[k1 + i] = f2[1, i] * f2[1, i]
+    w_sum = w.sum()
+    if not (math.isfinite(w_sum) and w_sum > 0):
+        out[0] = 2
+        return out
+    ref1 = _circ_mean(f1[0], w[:k1])
+    ref2 = _circ_mean(f2[0], w[k1:])
+    # Design: family 1 Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2];
+    #         family 2 Y2 + α2·E[q2] + δ·E[q1] − g1·E[q1·q2] − g2·E[q2²]  (q in tiles: /P).
+    d = np.zeros((n, 7))
+    obs = np.empty(n)
+    p2 = p * p
+    for i in range(k1):
+        d[i, 0] = 1.0
+        d[i, 1] = f1[3, i] / p
+        d[i, 4] = -f1[4, i] / p
+        d[i, 5] = -f1[5, i] / p2
+        d[i, 6] = -f1[6, i] / p2
+        obs[i] = _wrap_half(f1[0, i] - ref1)
+    for i in range(k2):
+        j = k1 + i
+        d[j, 2] = 1.0
+        d[j, 3] = f2[3, i] / p
+        d[j, 4] = f2[4, i] / p
+        d[j, 5] = -f2[6, i] / p2
+        d[j, 6] = -f2[5, i] / p2
+        obs[j] = _wrap_half(f2[0, i] - ref2)
+    w_max = w.max()
+    base = w / w_max
+    weights = base.copy()
+    sol = np.zeros(7)
+    resid = np.empty(n)
+    for _ in range(3):
+        ok = _solve_normal(d, weights, obs, sol)
+        if not ok:
+            out[0] = 3
+            return out
+        for i in range(n):
+            acc = 0.0
+            for k in range(7):
+                acc += d[i, k] * sol[k]
+            resid[i] = obs[i] - acc
+        # Robust reweighting (Cauchy) against blocks spoiled by a shadow edge or a stain.
+        scale = max(_weighted_median(np.abs(resid), base) * 1.4826, 1e-4)
+        inv = 1.0 / (2.5 * scale)
+        for i in range(n):
+            u = resid[i] * inv
+            weights[i] = base[i] / (1.0 + u * u)
+    diag = np.empty(7)
+    if not _normal_inverse_diag(d, weights, diag):
+        out[0] = 3
+        return out
+    dof = max(n - 7, 1)
+    sigma2 = 0.0
+    for i in range(n):
+        sigma2 += weights[i] * resid[i] * resid[i]
+    sigma2 /= dof
+    out[1] = ref1 + sol[0]
+    out[2] = ref2 + sol[2]
+    out[3] = sol[4]
+    out[4] = math.sqrt(max(diag[0] * sigma2, 0.0))
+    out[5] = math.sqrt(max(diag[2] * sigma2, 0.0))
+    out[6] = math.sqrt(max(diag[4] * sigma2, 0.0))
+    out[7] = sigma2
+    out[8] = w_sum / n
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    n, m = d.shape
+    a = np.zeros((m, m))
+    for i in range(n):
+        wi = weights[i]
+        for r in range(m):
+            v = wi * d[i, r]
+            if v != 0.0:
+                for c in range(m):
+                    a[r, c] += v * d[i, c]
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _lu(a: np.ndarray, perm: np.ndarray) -> bool:
+    """In-place LU with partial pivoting (LAPACK's getrf, unblocked); False if singular."""
+    m = a.shape[0]
+    for k in range(m):
+        perm[k] = k
+    for k in range(m):
+        piv = k
+        big = abs(a[k, k])
+        for r in range(k + 1, m):
+            if abs(a[r, k]) > big:
+                big = abs(a[r, k])
+                piv = r
+        if big == 0.0 or not math.isfinite(big):
+            return False
+        if piv != k:
+            for c in range(m):
+                tmp = a[k, c]
+                a[k, c] = a[piv, c]
+                a[piv, c] = tmp
+            tmp_i = perm[k]
+            perm[k] = perm[piv]
+            perm[piv] = tmp_i
+        for r in range(k + 1, m):
+            a[r, k] /= a[k, k]
+            f = a[r, k]
+            if f != 0.0:
+                for c in range(k + 1, m):
+                    a[r, c] -= f * a[k, c]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _lu_solve(lu: np.ndarray, perm: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
+    m = lu.shape[0]
+    for r in range(m):
+        x[r] = b[perm[r]]
+    for r in range(m):
+        for c in range(r):
+            x[r] -= lu[r, c] * x[c]
+    for r in range(m - 1, -1, -1):
+        for c in range(r + 1, m):
+            x[r] -= lu[r, c] * x[c]
+        x[r] /= lu[r, r]
+
+
+@njit(cache=True, nogil=True)
+def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray) -> bool:
+    """sol = (DᵀWD)⁻¹ DᵀW obs; False if the normal matrix is singular."""
+    n, m = d.shape
+    a = _normal_matrix(d, weights)
+    rhs = np.zeros(m)
+    for i in range(n):
+        v = weights[i] * obs[i]
+        for r in range(m):
+            rhs[r] += d[i, r] * v
+    perm = np.empty(m, dtype=np.int64)
+    if not _lu(a, perm):
+        return False
+    _lu_solve(a, perm, rhs, sol)
+    for k in range(m):
+        if not math.isfinite(sol[k]):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _normal_inverse_diag(d: np.ndarray, weights: np.ndarray, diag: np.ndarray) -> bool:
+    """The diagonal of (DᵀWD)⁻¹ (the parameters' unit variances); False if singular."""
+    m = d.shape[1]
+    a = _normal_matrix(d, weights)
+    perm = np.empty(m, dtype=np.int64)
+    if not _lu(a, perm):
+        return False
+    e = np.zeros(m)
+    x = np.empty(m)
+    for k in range(m):
+        e[:] = 0.0
+        e[k] = 1.0
+        _lu_solve(a, perm, e, x)
+        diag[k] = x[k]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _circ_mean(phase_tiles: np.ndarray, weights: np.ndarray) -> float:
+    re = 0.0
+    im = 0.0
+    for i in range(phase_tiles.size):
+        ang = 2.0 * math.pi * phase_tiles[i]
+        re += weights[i] * math.cos(ang)
+        im += weights[i] * math.sin(ang)
+    return math.atan2(im, re) / (2.0 * math.pi)
+
+
+@njit(cache=True, nogil=True)
+def _wrap_half(v: float) -> float:
+    return (v + 0.5) % 1.0 - 0.5
+
+
+@njit(cache=True, nogil=True)
+def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
+    order = np.argsort(v)
+    half = 0.5 * w.sum()
+    acc = 0.0
+    for k in range(order.size):
+        acc += w[order[k]]
+        if acc >= half:
+            return v[order[k]]
+    return v[order[-1]]
+
+
+_WARM = False
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, on toy input: a node then spends its
+    seconds of compiling at start, not on its first frame. Once per process."""
+    global _WARM
+    if _WARM:
+        return
+    p = 8
+    g = np.ones((2 * p, 2 * p), dtype=np.float32)
+    rows = np.arange(2 * p) % p
+    zeros = np.zeros(2 * p, dtype=np.int64)
+    orientation_sums(g)
+    fam1, fam2 = fold_families(g, g, p, p, p, zeros, rows, zeros, zeros, zeros, rows, 1, 1, 1, 1, True)
+    robust_fit(fam1.reshape(8, -1), fam2.reshape(8, -1), float(p), 1, 2)
+    _WARM = True
