@@ -428,17 +428,16 @@ class TileObserver:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=float("nan"),
         )
-        # 3. Directional gradient energy: family 1 lines (constant q1) only have d/dq1, family 2 d/dq2.
-        g1 = cv2.Sobel(rot, cv2.CV_32F, 0, 1, ksize=3)
-        g2 = cv2.Sobel(rot, cv2.CV_32F, 1, 0, ksize=3)
-        # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns, one pass over
-        #    both derivative images (vision_kernels.fold_families). Each family has its own layout
+        # 3. Directional gradient energy: family 1 lines (constant q1) only have d/dq1, family 2 d/dq2
+        #    (3×3 Sobel derivatives).
+        # 4. Fold modulo P in blocks: family 1 folds rows, family 2 folds columns; steps 3 and 4 in
+        #    one pass over the rotated frame (vision_kernels.fold_families). Each family has its own layout
         #    (see _family_edges): a block must hold a whole period along the fold but may be narrow
         #    across it, so a camera that sees only two or three tiles along one axis still gives
         #    each family enough blocks.
         lay = _fold_layout(hr, wr, p)  # every index array of the fold: they depend on the size only
         fam1, fam2 = kernels.fold_families(
-            g1, g2, rc, cc, p, lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2,
+            rot, rc, cc, p, lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2,
             lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
         )  # fmt: skip
         return self._fit(fam1, fam2, theta0, coherence, spread, shaded)

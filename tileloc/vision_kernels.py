@@ -22,8 +22,7 @@ from numba import njit
 
 @njit(cache=True, nogil=True)
 def fold_families(
-    g1: np.ndarray,
-    g2: np.ndarray,
+    rot: np.ndarray,
     rc: int,
     cc: int,
     p: int,
@@ -39,9 +38,11 @@ def fold_families(
     nt2: int,
     same: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Both families' blocks from the derivative images g1 = d/dq1, g2 = d/dq2 (NaN: no data).
+    """Both families' blocks from the rotated frame `rot` (float32, NaN: no data).
 
-    Family 1 folds rows: a pixel's bin is (fold band of its row, (row − rc) mod P, tangent band of
+    The derivatives are OpenCV's 3×3 Sobel (float32, its default border, BORDER_REFLECT_101),
+    taken where they are summed: g1 = d/dq1 (down the rows), g2 = d/dq2 (along them); a NaN
+    within a derivative's reach makes it NaN. Family 1 folds rows: a pixel's bin is (fold band of its row, (row − rc) mod P, tangent band of
     its column), family 2 the same with rows and columns swapped. A pixel counts where both
     derivatives are numbers; its energy g² enters wherever its own derivative is a number (as the
     NaN-patched energy images did). The geometric moments Σ q_r^i·q_c^j (i, j ≤ 2) per block are
@@ -49,7 +50,7 @@ def fold_families(
     bands) arrays: phase (tiles), amplitude, pixel count, then for family 1 E[q1], E[q2], E[q1²],
     E[q1·q2], E[q2²] and for family 2 E[q2], E[q1], E[q2²], E[q1·q2], E[q1²] (pixels).
     """
-    hr, wr = g1.shape
+    hr, wr = rot.shape
     s1 = np.zeros((nf1, p, nt1))
     c1 = np.zeros((nf1, p, nt1))
     # Family 2 bins by column: sums per (its tangent band, column) first, folded at the end.
@@ -66,7 +67,11 @@ def fold_families(
     starts = np.zeros(nt1 + 1, dtype=np.int64)
     for c in range(wr):
         starts[col_tan1[c] + 1] = c + 1
+    # This row's derivatives, from OpenCV's two passes (the row pass of rows r − 1, r, r + 1).
+    g1r = np.empty(wr, dtype=np.float32)
+    g2r = np.empty(wr, dtype=np.float32)
     for r in range(hr):
+        _sobel_row(rot, r, g1r, g2r)
         f1 = row_fold1[r]
         ph1 = row_phase1[r]
         t2 = row_tan2[r]
@@ -78,8 +83,8 @@ def fold_families(
             sa = 0.0
             ca = 0.0
             for c in range(starts[t1], starts[t1 + 1]):
-                a = np.float64(g1[r, c])  # squared in float64, as summed
-                b = np.float64(g2[r, c])
+                a = np.float64(g1r[c])  # squared in float64, as summed
+                b = np.float64(g2r[c])
                 a_ok = a == a
                 b_ok = b == b
                 if a_ok:
@@ -140,6 +145,29 @@ def fold_families(
             out2[6, fb, tb] = mm[1, 1] / m0
             out2[7, fb, tb] = mm[2, 0] / m0
     return out1, out2
+
+
+@njit(cache=True, nogil=True)
+def _sobel_row(rot: np.ndarray, r: int, g1: np.ndarray, g2: np.ndarray) -> None:
+    """Row r of OpenCV's 3×3 Sobel d/dy (g1) and d/dx (g2) of a float32 image, as OpenCV
+    evaluates them (the row pass, then the column pass, float32) at BORDER_REFLECT_101."""
+    h, w = rot.shape
+    xm = rot[_reflect101(r - 1, h)]
+    x0 = rot[r]
+    xp = rot[_reflect101(r + 1, h)]
+    two = np.float32(2.0)
+    for c in range(1, w - 1):  # the interior without a branch, so that it vectorises
+        smooth_m = (xm[c - 1] + xm[c + 1]) + two * xm[c]
+        smooth_p = (xp[c - 1] + xp[c + 1]) + two * xp[c]
+        g1[c] = smooth_p - smooth_m
+        g2[c] = ((xm[c + 1] - xm[c - 1]) + (xp[c + 1] - xp[c - 1])) + two * (x0[c + 1] - x0[c - 1])
+    for c in (0, w - 1):
+        cm = _reflect101(c - 1, w)
+        cp = _reflect101(c + 1, w)
+        smooth_m = (xm[cm] + xm[cp]) + two * xm[c]
+        smooth_p = (xp[cm] + xp[cp]) + two * xp[c]
+        g1[c] = smooth_p - smooth_m
+        g2[c] = ((xm[cp] - xm[cm]) + (xp[cp] - xp[cm])) + two * (x0[cp] - x0[cm])
 
 
 @njit(cache=True, nogil=True)
@@ -471,6 +499,6 @@ def warm_up() -> None:
     rows = np.arange(2 * p) % p
     zeros = np.zeros(2 * p, dtype=np.int64)
     orientation_sums(g)
-    fam1, fam2 = fold_families(g, g, p, p, p, zeros, rows, zeros, zeros, zeros, rows, 1, 1, 1, 1, True)
+    fam1, fam2 = fold_families(g, p, p, p, zeros, rows, zeros, zeros, zeros, rows, 1, 1, 1, 1, True)
     robust_fit(fam1.reshape(8, -1), fam2.reshape(8, -1), float(p), 1, 2)
     _WARM = True

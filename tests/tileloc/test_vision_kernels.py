@@ -12,23 +12,23 @@ from tileloc import vision_kernels as K
 from tileloc.vision import _fold_layout
 
 
-def _derivatives(hr: int, wr: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Random derivative images with NaN where a rotated frame leaves the image (a corner) and a
-    few NaN blots (shadow edges); g1 and g2 NaN in slightly different places, as Sobel makes them."""
+def _rotated_frame(hr: int, wr: int, seed: int) -> np.ndarray:
+    """A rotated frame as the warp leaves it: NaN outside the image (a corner) and a few NaN blots
+    (masked shadow edges) in a textured float32 image."""
     rng = np.random.default_rng(seed)
-    g1 = rng.normal(0.0, 1.0, (hr, wr)).astype(np.float32)
-    g2 = rng.normal(0.0, 1.0, (hr, wr)).astype(np.float32)
+    rot = cv2.GaussianBlur(rng.normal(3.0, 1.0, (hr, wr)).astype(np.float32), (0, 0), 1.2)
     rr, cc = np.mgrid[0:hr, 0:wr]
-    corner = rr + cc < 0.3 * (hr + wr)
-    g1[corner] = np.nan
-    g2[corner | (rr + cc == int(0.3 * (hr + wr)))] = np.nan
+    rot[rr + cc < 0.3 * (hr + wr)] = np.nan
     for _ in range(5):
         r, c = rng.integers(0, hr), rng.integers(0, wr)
-        g1[r : r + 4, c : c + 9] = np.nan
-    return g1, g2
+        rot[r : r + 4, c : c + 9] = np.nan
+    return rot
 
 
-def _reference(g1: np.ndarray, g2: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
+def _reference(rot: np.ndarray, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fold as NumPy and OpenCV state it: Sobel images, NaN-patched energies, bin sums."""
+    g1 = cv2.Sobel(rot, cv2.CV_32F, 0, 1, ksize=3)
+    g2 = cv2.Sobel(rot, cv2.CV_32F, 1, 0, ksize=3)
     hr, wr = g1.shape
     lay = _fold_layout(hr, wr, p)
     rc, cc = (hr - 1) // 2, (wr - 1) // 2
@@ -77,13 +77,13 @@ def _reference(g1: np.ndarray, g2: np.ndarray, p: int) -> tuple[np.ndarray, np.n
 
 @pytest.mark.parametrize(("hr", "wr", "p", "seed"), [(241, 321, 60, 1), (397, 395, 60, 2), (381, 257, 51, 3)])
 def test_fold_families_equals_the_plain_sums(hr: int, wr: int, p: int, seed: int) -> None:
-    g1, g2 = _derivatives(hr, wr, seed)
+    rot = _rotated_frame(hr, wr, seed)
     lay = _fold_layout(hr, wr, p)
     got1, got2 = K.fold_families(
-        g1, g2, (hr - 1) // 2, (wr - 1) // 2, p, lay.row_fold1, lay.row_phase1, lay.row_tan2,
+        rot, (hr - 1) // 2, (wr - 1) // 2, p, lay.row_fold1, lay.row_phase1, lay.row_tan2,
         lay.col_tan1, lay.col_fold2, lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
     )  # fmt: skip
-    want1, want2 = _reference(g1, g2, p)
+    want1, want2 = _reference(rot, p)
     assert (got1[1] > 0).sum() >= 4 and (got2[1] > 0).sum() >= 4  # the test has blocks to compare
     assert (got1[1] == 0).any()  # and the corner leaves some incomplete ones
     np.testing.assert_allclose(got1, want1, rtol=1e-9, atol=1e-9)
