@@ -61,6 +61,9 @@ if ((venv)); then
     python3 -m venv "$prefix/venv"
     "$prefix/venv/bin/pip" install --quiet --upgrade pip
     "$prefix/venv/bin/pip" install --quiet "$src"
+    # Compile the vision's kernels now, as root, into the venv's caches: the services' user cannot
+    # write there, and would otherwise compile them (seconds) at every start.
+    "$prefix/venv/bin/python" -c "from tileloc.vision_kernels import warm_up; warm_up()"
 fi
 rm -rf "$prefix/share/deploy"
 cp -r "$here" "$prefix/share/deploy"

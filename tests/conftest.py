@@ -40,3 +40,13 @@ def child_env() -> dict[str, str]:
 @pytest.fixture
 def tileloc_cmd() -> list[str]:
     return [sys.executable, "-m", "tileloc.runtime.cli"]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_vision_kernels() -> None:
+    """Compile the vision's kernels once, before any test starts a node process: those then load
+    them from the cache (~0.3 s) instead of each compiling them (seconds) against its start-up
+    timeout."""
+    from tileloc.vision_kernels import warm_up
+
+    warm_up()
