@@ -23,6 +23,7 @@ import copy
 import logging
 import math
 import os
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -32,8 +33,13 @@ from tileloc.runtime.node import Context, Input, Node
 from tileloc.sim.camera import SimCamera
 from tileloc.sim.world import NS, World
 
-# Event kinds, in the order they run when due at the same instant.
-TRUTH, COMPASS, ODOMETRY, CAN, CAMERA = range(5)
+# Real time: the last part of a wait for an event is a blocking sleep, to the event's instant.
+_PRECISE_SLEEP_S = 0.002
+
+# Event kinds, in the order they run when due at the same instant. The frame first: every third
+# frame (30 fps) falls on the CAN emulator's 5 ms grid, and behind a poll (the driver's SDOs
+# answered, compass frames sent) it went out late in real time, the latency's slowest frames.
+CAMERA, TRUTH, COMPASS, ODOMETRY, CAN = range(5)
 
 
 class Cadence:
@@ -166,14 +172,29 @@ class SimNode(Node):
                     self._render_ahead(cam.due_ns)
                 else:
                     wake = min(wake, cam.due_ns - self._lead_ns)
-            delay_s = (wake - self.ctx.now_ns()) / NS
-            if delay_s > 0:
-                await asyncio.sleep(delay_s)
+            await self._sleep_until(wake)
             try:
                 self.advance(self.ctx.now_ns(), max_late_ns=max_late_ns)
             except Exception as exc:  # keep the world running; the count shows the problem
                 self.ctx.count("event_error")
                 self.ctx.log.warning("event", f"sim: event failed: {exc!r}")
+
+    async def _sleep_until(self, wake_ns: int) -> None:
+        """Sleep until `wake_ns` on the runtime clock, to within ~0.1 ms rather than asyncio's 1 ms.
+
+        The event loop waits in whole milliseconds, rounded up: a frame then went out up to 1 ms
+        after its stamp, every frame, which the localizer's latency counts (stamp → estimate).
+        The last _PRECISE_SLEEP_S is a blocking nanosleep: nothing else of this node's waits on
+        its loop meanwhile (in CAN mode it ignores `cmd/wheels`; health is once a second).
+        """
+        delay_s = (wake_ns - self.ctx.now_ns()) / NS
+        if delay_s > _PRECISE_SLEEP_S:
+            await asyncio.sleep(delay_s - _PRECISE_SLEEP_S)
+        delay_s = (wake_ns - self.ctx.now_ns()) / NS
+        if delay_s > 0:
+            time.sleep(delay_s)
+        else:
+            await asyncio.sleep(0)  # let the loop run between back-to-back events
 
     def _yield_cpu(self) -> None:
         """Real time only: lower this process's priority by `sim.nice`.

@@ -90,3 +90,39 @@ def test_frame_rendered_ahead_is_used_only_if_no_command_came_between() -> None:
     node.advance(due2)
     assert host.detail.get("frames_rendered_ahead") == 1 and node.frames == 2
     ls.stop()
+
+
+def test_a_frame_goes_out_before_the_other_events_of_its_instant() -> None:
+    # Every third frame (30 fps) falls on the 100 Hz odometry's and 50 Hz compass's grid: there the
+    # frame is published first, so that in real time it does not wait behind them.
+    seen: list[tuple[int, str]] = []
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    ls, _ = build_lockstep(config, ["sim"])
+    ls.tap(lambda path, _m, _p, _e, t: seen.append((t, path)))
+    ls.run_for(0.2)
+    ls.stop()
+    at_100ms = [path for t, path in seen if t == NS // 10]
+    assert "sensors/odometry" in at_100ms and "sensors/compass" in at_100ms
+    assert at_100ms.index("camera/image") < at_100ms.index("sensors/odometry")
+    assert at_100ms.index("camera/image") < at_100ms.index("sensors/compass")
+
+
+def test_real_time_sleep_never_wakes_before_the_event() -> None:
+    import asyncio
+    import time
+
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    ls, hosts = build_lockstep(config, ["sim"])
+    node = hosts["sim"].node
+    node.ctx.now_ns = time.monotonic_ns  # type: ignore[method-assign]  # the runtime's clock, here
+    early_ns: list[int] = []
+
+    async def main() -> None:
+        for delay_ms in (0.3, 1.7, 3.1, 5.0):
+            wake = time.monotonic_ns() + int(delay_ms * 1e6)
+            await node._sleep_until(wake)
+            early_ns.append(wake - time.monotonic_ns())
+
+    asyncio.run(main())
+    ls.stop()
+    assert max(early_ns) <= 0, early_ns
