@@ -363,7 +363,7 @@ class LocalizerNode(Node):
         self._last_image_ns = msg.stamp_ns
         pixels, previous = msg.pixels, self._last_pixels
         self._last_pixels = pixels
-        if previous is not None and previous.shape == pixels.shape and np.array_equal(previous, pixels):
+        if previous is not None and previous.shape == pixels.shape and _same_pixels(previous, pixels):
             # Bit-identical to the last frame: a real sensor's noise never repeats, so this is a stuck
             # pipeline re-sending an old view with a new stamp, a wrong observation. Predict instead.
             self.ctx.count("image_frozen")
@@ -421,6 +421,15 @@ class LocalizerNode(Node):
     def stop(self) -> None:
         self._last_saved_ns = None
         self._save()
+
+
+def _same_pixels(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit-identical frames. A sparse sample first: sensor noise makes every real frame differ
+    there, so the full comparison (both frames read, 600 kB at 640×480: 60 µs a frame) runs only
+    for a frame that is likely frozen."""
+    fa, fb = a.reshape(-1), b.reshape(-1)
+    step = max(1, fa.size // 512)
+    return bool(np.array_equal(fa[::step], fb[::step]) and np.array_equal(a, b))
 
 
 def _finite_number(v: object) -> bool:

@@ -285,3 +285,16 @@ def test_a_resumed_localizer_waits_for_the_history_longer_than_a_plain_hold(tmp_
     _send(ls3, "camera/image", _frame(ls3.now_ns, 8))
     ls3.run_for(HISTORY_WAIT_S + 0.2)
     assert not host3.node._held and host3.node._odometry_absent
+
+
+def test_a_frame_differing_off_the_sampled_pixels_is_not_frozen() -> None:
+    from tileloc.runtime.localizer_node import _same_pixels
+
+    a = np.random.default_rng(1).integers(0, 256, (480, 640), dtype=np.uint8)
+    b = a.copy()
+    assert _same_pixels(a, b)
+    b[0, 1] ^= 1  # not on the sample grid (every 600th pixel): only the full comparison sees it
+    assert not _same_pixels(a, b)
+    c = a.copy()
+    c[0, 0] ^= 1  # on it
+    assert not _same_pixels(a, c)
