@@ -61,9 +61,12 @@ if ((venv)); then
     python3 -m venv "$prefix/venv"
     "$prefix/venv/bin/pip" install --quiet --upgrade pip
     "$prefix/venv/bin/pip" install --quiet "$src"
-    # Compile the vision's kernels now, as root, into the venv's caches: the services' user cannot
-    # write there, and would otherwise compile them (seconds) at every start.
-    "$prefix/venv/bin/python" -c "from tileloc.vision_kernels import warm_up; warm_up()"
+    # Compile the vision's kernels now into the localizer's cache (its unit's NUMBA_CACHE_DIR), so
+    # that its first start does not spend seconds on it.
+    install -d -m 0750 "$root/var/cache/tileloc" "$root/var/cache/tileloc/numba"
+    NUMBA_CACHE_DIR="$root/var/cache/tileloc/numba" \
+        "$prefix/venv/bin/python" -c "from tileloc.vision_kernels import warm_up; warm_up()"
+    if id tileloc >/dev/null 2>&1; then chown -R tileloc:tileloc "$root/var/cache/tileloc"; fi
 fi
 rm -rf "$prefix/share/deploy"
 cp -r "$here" "$prefix/share/deploy"

@@ -7,20 +7,34 @@ every array came in cold and the vision took twice its back-to-back time. Here t
 two derivative images once and writes only the block sums, and the fit is one call. Same
 arithmetic as the array version it replaced (sums in float64): results agree to ~1e-9 tile.
 
-Compiled on first use and cached beside this file (`cache=True`): the first process after an
-install spends ~2 s compiling, later ones ~0.3 s loading. `warm_up()` does it on purpose, at a
-node's start rather than on its first frame.
+Compiled on first use and cached (beside this file, or in NUMBA_CACHE_DIR, or the user's cache
+directory): the first process after an install spends ~5 s compiling, later ones ~0.3 s loading.
+`warm_up()` does it on purpose, at a node's start rather than on its first frame.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True)
+def _kernel(fn: Callable[..., Any]) -> Any:
+    """Compiled, without the GIL, cached where numba can keep a cache.
+
+    Where it cannot (a read-only install and no writable home or NUMBA_CACHE_DIR: numba refuses
+    `cache=True` then, at import), compiled again in every process instead, seconds at its start.
+    """
+    try:
+        return njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available for file ..."
+        return njit(cache=False, nogil=True)(fn)
+
+
+@_kernel
 def fold_families(
     rot: np.ndarray,
     rc: int,
@@ -147,7 +161,7 @@ def fold_families(
     return out1, out2
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _sobel_row(rot: np.ndarray, r: int, g1: np.ndarray, g2: np.ndarray) -> None:
     """Row r of OpenCV's 3×3 Sobel d/dy (g1) and d/dx (g2) of a float32 image, as OpenCV
     evaluates them (the row pass, then the column pass, float32) at BORDER_REFLECT_101."""
@@ -170,7 +184,7 @@ def _sobel_row(rot: np.ndarray, r: int, g1: np.ndarray, g2: np.ndarray) -> None:
         g2[c] = ((xm[cp] - xm[cm]) + (xp[cp] - xp[cm])) + two * (x0[cp] - x0[cm])
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _reflect101(i: int, n: int) -> int:
     """OpenCV's default border (BORDER_REFLECT_101): -1 → 1, n → n − 2."""
     if i < 0:
@@ -180,7 +194,7 @@ def _reflect101(i: int, n: int) -> int:
     return i
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def orientation_sums(jf: np.ndarray) -> np.ndarray:
     """[Re, Im, energy, NaN pixels] of Σ (gu + i·gv)⁴/|g|² over every other pixel and row.
 
@@ -232,7 +246,7 @@ def orientation_sums(jf: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     """Per block the mean profile's fundamental: phase (tiles) and amplitude × √pixels.
 
@@ -263,7 +277,7 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     return out
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def robust_fit(
     f1: np.ndarray, f2: np.ndarray, p: float, min_blocks: int, min_blocks_total: int
 ) -> np.ndarray:
@@ -359,7 +373,7 @@ def robust_fit(
     return out
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
     n, m = d.shape
     a = np.zeros((m, m))
@@ -373,7 +387,7 @@ def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return a
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _lu(a: np.ndarray, perm: np.ndarray) -> bool:
     """In-place LU with partial pivoting (LAPACK's getrf, unblocked); False if singular."""
     m = a.shape[0]
@@ -405,7 +419,7 @@ def _lu(a: np.ndarray, perm: np.ndarray) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _lu_solve(lu: np.ndarray, perm: np.ndarray, b: np.ndarray, x: np.ndarray) -> None:
     m = lu.shape[0]
     for r in range(m):
@@ -419,7 +433,7 @@ def _lu_solve(lu: np.ndarray, perm: np.ndarray, b: np.ndarray, x: np.ndarray) ->
         x[r] /= lu[r, r]
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray) -> bool:
     """sol = (DᵀWD)⁻¹ DᵀW obs; False if the normal matrix is singular."""
     n, m = d.shape
@@ -439,7 +453,7 @@ def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.n
     return True
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _normal_inverse_diag(d: np.ndarray, weights: np.ndarray, diag: np.ndarray) -> bool:
     """The diagonal of (DᵀWD)⁻¹ (the parameters' unit variances); False if singular."""
     m = d.shape[1]
@@ -457,7 +471,7 @@ def _normal_inverse_diag(d: np.ndarray, weights: np.ndarray, diag: np.ndarray) -
     return True
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _circ_mean(phase_tiles: np.ndarray, weights: np.ndarray) -> float:
     re = 0.0
     im = 0.0
@@ -468,12 +482,12 @@ def _circ_mean(phase_tiles: np.ndarray, weights: np.ndarray) -> float:
     return math.atan2(im, re) / (2.0 * math.pi)
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _wrap_half(v: float) -> float:
     return (v + 0.5) % 1.0 - 0.5
 
 
-@njit(cache=True, nogil=True)
+@_kernel
 def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
     order = np.argsort(v)
     half = 0.5 * w.sum()

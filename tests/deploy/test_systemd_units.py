@@ -84,6 +84,11 @@ def test_units_run_as_an_unprivileged_watchdogged_notify_service() -> None:
         ):
             assert f"\n{line}\n" in text, f"{name}: no {line}"
         assert "\nWatchdogSec=" in text, name
+    # numba keeps no cache where it cannot write: the localizer's compiled vision kernels need a
+    # writable directory of their own under ProtectSystem=strict.
+    loc = (DEPLOY / "systemd/tileloc@localizer.service.d/10-localizer.conf").read_text()
+    assert "\nCacheDirectory=tileloc\n" in loc
+    assert "\nEnvironment=NUMBA_CACHE_DIR=/var/cache/tileloc/numba\n" in loc
     can = (DEPLOY / "systemd/tileloc@can.service.d/10-can.conf").read_text()
     assert "After=sys-subsystem-net-devices-can0.device" in can
     assert "BitRate=" in (DEPLOY / "network/80-tileloc-can0.network").read_text()

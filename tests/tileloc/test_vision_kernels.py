@@ -196,3 +196,21 @@ def test_robust_fit_says_why_it_cannot_fit() -> None:
     f2_flat = f2.copy()
     f2_flat[3:] = 0.0
     assert K.robust_fit(flat, f2_flat, p, 4, 12)[0] == 3
+
+
+def test_kernels_compile_without_a_cache_where_numba_cannot_keep_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    # numba refuses cache=True at import when it has nowhere to write (a read-only install, no
+    # writable home): the vision must still import, compiled per process. (As root every directory
+    # is writable, so numba's refusal is stood in for here, in its own words.)
+    calls: list[dict[str, bool]] = []
+
+    def njit(**options: bool):  # type: ignore[no-untyped-def]
+        calls.append(options)
+        if options["cache"]:
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'k.py'")
+        return lambda fn: fn
+
+    monkeypatch.setattr(K, "njit", njit)
+    f = K._kernel(lambda x: x + 1)
+    assert f(1) == 2
+    assert calls == [{"cache": True, "nogil": True}, {"cache": False, "nogil": True}]
