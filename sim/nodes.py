@@ -43,16 +43,18 @@ CAMERA, TRUTH, COMPASS, ODOMETRY, CAN = range(5)
 
 
 class Cadence:
-    """Due times t0 + round(k·period), k = 1, 2, ...: exact on average, no drift from rounding."""
+    """Due times t0 + round((k + phase)·period), k = 0, 1, ...: exact on average, no drift from
+    rounding; `phase` 1: the first one period after t0."""
 
-    def __init__(self, t0_ns: int, rate_hz: float) -> None:
+    def __init__(self, t0_ns: int, rate_hz: float, phase: float = 1.0) -> None:
         self.t0_ns = t0_ns
         self.period_ns = NS / rate_hz
-        self.k = 1
+        self.phase = phase
+        self.k = 0
 
     @property
     def due_ns(self) -> int:
-        return self.t0_ns + int(round(self.k * self.period_ns))
+        return self.t0_ns + int(round((self.k + self.phase) * self.period_ns))
 
     def advance(self) -> None:
         self.k += 1
@@ -101,7 +103,10 @@ class SimNode(Node):
             self._emit[COMPASS] = self._compass
             self._emit[ODOMETRY] = self._odometry
         else:
-            self._cadences[CAN] = Cadence(t0, emulator_rate_hz(cfg))
+            # Half a period out of step with the other cadences: a real controller answers at its
+            # own phase, and on the common grid every third frame (30 fps) fell due at the same
+            # instant as a poll, which then ran beside that frame's processing in real time.
+            self._cadences[CAN] = Cadence(t0, emulator_rate_hz(cfg), phase=0.5)
             self._emit[CAN] = self._can
         self._truth()
         self.ctx.set_detail("sensors", self.mode)

@@ -189,6 +189,11 @@ def run_fast(
 
 
 # -- real time ----------------------------------------------------------------------------------
+# Niceness of the real-time recorder's writer thread (only that thread: Zenoh's and the router's
+# threads in the same process keep theirs).
+RECORDER_NICE = 15
+
+
 class ZenohRecorder:
     """Record every key of the robot from a Zenoh session into MCAP, on a writer thread.
 
@@ -219,6 +224,14 @@ class ZenohRecorder:
             self.dropped += 1
 
     def _run(self) -> None:
+        # The writer yields to the nodes: PNG-encoding a kept frame is ~10 ms of CPU, beside the
+        # localizer's work on that frame (the kept frames were the latency's slowest tenth, +0.4 and
+        # +1.2 ms median in two runs; +0.5 and +0.3 with the writer niced). Timestamps are taken
+        # on receipt, so a late write moves none.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RECORDER_NICE)
+        except (OSError, AttributeError):  # not Linux: the thread keeps the process's priority
+            pass
         while (item := self._queue.get()) is not None:
             full_key, payload, t_ns = item
             path = key_path(full_key)

@@ -126,3 +126,22 @@ def test_real_time_sleep_never_wakes_before_the_event() -> None:
     asyncio.run(main())
     ls.stop()
     assert max(early_ns) <= 0, early_ns
+
+
+def test_the_emulator_polls_half_a_period_off_the_frames() -> None:
+    # A frame and a CAN poll due at the same instant ran side by side in real time: the emulator's
+    # cadence is half a period out of step, so no poll ever falls on a frame's stamp.
+    config = private_virtual_bus(sim_config("default"))
+    ls, hosts = build_lockstep(config, ["sim", "can"])
+    node = hosts["sim"].node
+    polls: list[int] = []
+    poll = node.emulator.poll
+    node.emulator.poll = lambda now_ns: (polls.append(now_ns), poll(now_ns))  # type: ignore[method-assign]
+    frames: list[int] = []
+    ls.tap(lambda path, _m, _p, _e, t: frames.append(t) if path == "camera/image" else None)
+    ls.run_for(1.0)
+    ls.stop()
+    period = round(NS / config.sim.can_poll_hz)
+    assert len(polls) == config.sim.can_poll_hz and len(frames) == 30
+    assert polls[0] == period // 2 and all(b - a == period for a, b in zip(polls, polls[1:], strict=False))
+    assert not set(polls) & set(frames)
