@@ -1,11 +1,13 @@
-"""The vision's inner loops, compiled (numba): the fold of the gradient energy and the robust fit.
+"""The vision's inner loops, compiled (numba): orientation sums, the fold of the gradient energy
+and the robust fit.
 
-Why compiled: written with NumPy and OpenCV, steps 3–4 of the primary method were ~60 calls on
-small arrays a frame, each a few µs of dispatch, and each pass over the rotated frame a trip to
-memory. Run once every 33 ms in real time, after the other nodes had the core, every call and
-every array came in cold and the vision took twice its back-to-back time. Here the fold reads the
-two derivative images once and writes only the block sums, and the fit is one call. Same
-arithmetic as the array version it replaced (sums in float64): results agree to ~1e-9 tile.
+Why compiled: written with NumPy and OpenCV, steps 1 and 3–4 of the primary method were ~70 calls
+on small arrays a frame, each a few µs of dispatch, and ~15 passes over the rotated frame. Run once
+every 33 ms in real time, after the other nodes had the core, every call and every array came in
+cold and the vision took twice its back-to-back time. Here the fold reads the rotated frame once
+(taking the Sobel derivatives itself) and writes only the block sums, and the fit is one call.
+Same arithmetic as the array version it replaced (sums in float64): on 1100 simulated frames the
+observations agree to 1.3e-8 tile and the bounds to 8e-6 of themselves.
 
 Compiled on first use and cached (beside this file, or in NUMBA_CACHE_DIR, or the user's cache
 directory): the first process after an install spends ~5 s compiling, later ones ~0.3 s loading.
@@ -56,8 +58,9 @@ def fold_families(
 
     The derivatives are OpenCV's 3×3 Sobel (float32, its default border, BORDER_REFLECT_101),
     taken where they are summed: g1 = d/dq1 (down the rows), g2 = d/dq2 (along them); a NaN
-    within a derivative's reach makes it NaN. Family 1 folds rows: a pixel's bin is (fold band of its row, (row − rc) mod P, tangent band of
-    its column), family 2 the same with rows and columns swapped. A pixel counts where both
+    within a derivative's reach makes it NaN. Family 1 folds rows: a pixel's bin is (fold band of
+    its row, (row − rc) mod P, tangent band of its column), family 2 the same with rows and columns
+    swapped. A pixel counts where both
     derivatives are numbers; its energy g² enters wherever its own derivative is a number (as the
     NaN-patched energy images did). The geometric moments Σ q_r^i·q_c^j (i, j ≤ 2) per block are
     taken on every other row and column: smooth quantities. Returns two (8, fold bands, tangent
