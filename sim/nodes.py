@@ -36,9 +36,10 @@ from tileloc.sim.world import NS, World
 # Real time: the last part of a wait for an event is a blocking sleep, to the event's instant.
 _PRECISE_SLEEP_S = 0.002
 
-# Event kinds, in the order they run when due at the same instant. The frame first: every third
-# frame (30 fps) falls on the CAN emulator's 5 ms grid, and behind a poll (the driver's SDOs
-# answered, compass frames sent) it went out late in real time, the latency's slowest frames.
+# Event kinds, in the order they run when due at the same instant. The frame first, so that in
+# real time it does not wait behind the other outputs of its instant: every third frame (30 fps)
+# falls on the 100 Hz and 50 Hz grids (and fell on the CAN polls' before those were put half a
+# period out of step; the frames behind a poll were the latency's slowest).
 CAMERA, TRUTH, COMPASS, ODOMETRY, CAN = range(5)
 
 
@@ -189,8 +190,9 @@ class SimNode(Node):
 
         The event loop waits in whole milliseconds, rounded up: a frame then went out up to 1 ms
         after its stamp, every frame, which the localizer's latency counts (stamp → estimate).
-        The last _PRECISE_SLEEP_S is a blocking nanosleep: nothing else of this node's waits on
-        its loop meanwhile (in CAN mode it ignores `cmd/wheels`; health is once a second).
+        The last _PRECISE_SLEEP_S is a blocking nanosleep: little else of this node's waits on its
+        loop meanwhile (health once a second; `cmd/wheels` is ignored in CAN mode and waits at most
+        those 2 ms in direct mode).
         """
         delay_s = (wake_ns - self.ctx.now_ns()) / NS
         if delay_s > _PRECISE_SLEEP_S:

@@ -544,8 +544,8 @@ class TileObserver:
 
     def _fit(
         self,
-        fam1: tuple[np.ndarray, ...],
-        fam2: tuple[np.ndarray, ...],
+        fam1: np.ndarray,
+        fam2: np.ndarray,
         theta0: float,
         coherence: float,
         spread: float,
@@ -558,7 +558,8 @@ class TileObserver:
 
         α: scale errors, δ: heading correction (rad), g: perspective (an unmodelled tilt moves a
         feature at q by q·(g·q)); block means of q and q² rather than block centres, so the
-        intercepts are the phases at the principal point itself.
+        intercepts are the phases at the principal point itself. `fam1`, `fam2`: the families'
+        blocks as vision_kernels.fold_families returns them; the fit is vision_kernels.robust_fit.
         """
         fit = kernels.robust_fit(
             fam1.reshape(8, -1), fam2.reshape(8, -1), float(self._period), _MIN_BLOCKS, _MIN_BLOCKS_TOTAL
