@@ -80,48 +80,45 @@ def fold_families(
     m2 = np.zeros((3, 3, nt2, nf2))
     row1 = np.zeros((nt1, 3))
     row2 = np.zeros((nf2, 3))
-    # Family 1's tangent bands are runs of columns: where each starts.
+    # Family 1's tangent bands and family 2's fold bands are runs of columns: where each starts.
     starts = np.zeros(nt1 + 1, dtype=np.int64)
+    starts2 = np.zeros(nf2 + 1, dtype=np.int64)
     for c in range(wr):
         starts[col_tan1[c] + 1] = c + 1
-    # This row's derivatives, from OpenCV's two passes (the row pass of rows r − 1, r, r + 1).
+        starts2[col_fold2[c] + 1] = c + 1
+    # This row's derivatives, from OpenCV's two passes (the row pass of rows r − 1, r, r + 1), and
+    # from them its energies (0 where NaN) and which pixels count (1.0 where both are numbers).
     g1r = np.empty(wr, dtype=np.float32)
     g2r = np.empty(wr, dtype=np.float32)
+    e1r = np.empty(wr)
+    valid = np.empty(wr)
     for r in range(hr):
         _sobel_row(rot, r, g1r, g2r)
         f1 = row_fold1[r]
         ph1 = row_phase1[r]
         t2 = row_tan2[r]
-        even_r = r % 2 == 0
-        if even_r:
-            row1[:, :] = 0.0
-            row2[:, :] = 0.0
+        for c in range(wr):  # branch-free, so that it vectorises
+            a = np.float64(g1r[c])  # squared in float64, as summed
+            b = np.float64(g2r[c])
+            ea = a * a
+            eb = b * b
+            a_ok = ea == ea
+            b_ok = eb == eb
+            e1r[c] = ea if a_ok else 0.0
+            both = 1.0 if (a_ok and b_ok) else 0.0
+            valid[c] = both
+            s2c[t2, c] += eb if b_ok else 0.0
+            c2c[t2, c] += both
         for t1 in range(nt1):
-            sa = 0.0
-            ca = 0.0
-            for c in range(starts[t1], starts[t1 + 1]):
-                a = np.float64(g1r[c])  # squared in float64, as summed
-                b = np.float64(g2r[c])
-                a_ok = a == a
-                b_ok = b == b
-                if a_ok:
-                    sa += a * a
-                if b_ok:
-                    s2c[t2, c] += b * b
-                if a_ok and b_ok:
-                    ca += 1.0
-                    c2c[t2, c] += 1.0
-                    if even_r and c % 2 == 0:
-                        qc = float(c - cc)
-                        row1[t1, 0] += 1.0
-                        row1[t1, 1] += qc
-                        row1[t1, 2] += qc * qc
-                        f2 = col_fold2[c]
-                        row2[f2, 0] += 1.0
-                        row2[f2, 1] += qc
-                        row2[f2, 2] += qc * qc
+            sa, ca = _band_sums(e1r, valid, starts[t1], starts[t1 + 1])
             s1[f1, ph1, t1] += sa
             c1[f1, ph1, t1] += ca
+        even_r = r % 2 == 0
+        if even_r:
+            for t1 in range(nt1):
+                _moment_sums(valid, starts[t1], starts[t1 + 1], cc, row1[t1])
+            for f2 in range(nf2):
+                _moment_sums(valid, starts2[f2], starts2[f2 + 1], cc, row2[f2])
         if even_r:
             qr = float(r - rc)
             for i in range(3):
@@ -162,6 +159,48 @@ def fold_families(
             out2[6, fb, tb] = mm[1, 1] / m0
             out2[7, fb, tb] = mm[2, 0] / m0
     return out1, out2
+
+
+@_kernel
+def _band_sums(e: np.ndarray, valid: np.ndarray, lo: int, hi: int) -> tuple[float, float]:
+    """(Σ e, Σ valid) over [lo, hi), in four running sums: one would wait on each add's latency."""
+    s0 = s1 = s2 = s3 = 0.0
+    n0 = n1 = n2 = n3 = 0.0
+    c = lo
+    while c + 4 <= hi:
+        s0 += e[c]
+        s1 += e[c + 1]
+        s2 += e[c + 2]
+        s3 += e[c + 3]
+        n0 += valid[c]
+        n1 += valid[c + 1]
+        n2 += valid[c + 2]
+        n3 += valid[c + 3]
+        c += 4
+    while c < hi:
+        s0 += e[c]
+        n0 += valid[c]
+        c += 1
+    return (s0 + s1) + (s2 + s3), (n0 + n1) + (n2 + n3)
+
+
+@_kernel
+def _moment_sums(valid: np.ndarray, lo: int, hi: int, cc: int, out: np.ndarray) -> None:
+    """out = (Σ v, Σ v·q, Σ v·q²) over the even columns of [lo, hi), q = column − cc, v = valid.
+
+    Summed as integers (exact, and without float adds' latency), returned as floats."""
+    n = 0
+    m1 = 0
+    m2 = 0
+    for c in range(lo + (lo & 1), hi, 2):
+        v = 1 if valid[c] != 0.0 else 0
+        q = c - cc
+        n += v
+        m1 += v * q
+        m2 += v * q * q
+    out[0] = n
+    out[1] = m1
+    out[2] = m2
 
 
 @_kernel
@@ -258,6 +297,12 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     """
     nf, _, nt = s.shape
     out = np.zeros((8, nf, nt))
+    cos_k = np.empty(p)  # the carrier e^(−2πik/P), once for every block
+    sin_k = np.empty(p)
+    for k in range(p):
+        ang = -2.0 * math.pi * k / p
+        cos_k[k] = math.cos(ang)
+        sin_k[k] = math.sin(ang)
     for fb in range(nf):
         for tb in range(nt):
             count = 0.0
@@ -270,9 +315,8 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
                 if ck > 0.5:
                     covered += 1
                 prof = s[fb, k, tb] / max(ck, 1e-9)
-                ang = -2.0 * math.pi * k / p
-                re += prof * math.cos(ang)
-                im += prof * math.sin(ang)
+                re += prof * cos_k[k]
+                im += prof * sin_k[k]
             out[2, fb, tb] = count
             if covered == p and count >= 4 * p:
                 out[0, fb, tb] = math.atan2(im, re) / (2.0 * math.pi)
