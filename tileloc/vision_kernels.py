@@ -97,7 +97,7 @@ def fold_families(
         f1 = row_fold1[r]
         ph1 = row_phase1[r]
         t2 = row_tan2[r]
-        for c in range(wr):  # branch-free, so that it vectorises
+        for c in range(wr):
             a = np.float64(g1r[c])  # squared in float64, as summed
             b = np.float64(g2r[c])
             ea = a * a
@@ -163,32 +163,20 @@ def fold_families(
 
 @_kernel
 def _band_sums(e: np.ndarray, valid: np.ndarray, lo: int, hi: int) -> tuple[float, float]:
-    """(Σ e, Σ valid) over [lo, hi), in four running sums: one would wait on each add's latency."""
-    s0 = s1 = s2 = s3 = 0.0
-    n0 = n1 = n2 = n3 = 0.0
-    c = lo
-    while c + 4 <= hi:
-        s0 += e[c]
-        s1 += e[c + 1]
-        s2 += e[c + 2]
-        s3 += e[c + 3]
-        n0 += valid[c]
-        n1 += valid[c + 1]
-        n2 += valid[c + 2]
-        n3 += valid[c + 3]
-        c += 4
-    while c < hi:
-        s0 += e[c]
-        n0 += valid[c]
-        c += 1
-    return (s0 + s1) + (s2 + s3), (n0 + n1) + (n2 + n3)
+    """(Σ e, Σ valid) over [lo, hi)."""
+    se = 0.0
+    n = 0.0
+    for c in range(lo, hi):
+        se += e[c]
+        n += valid[c]
+    return se, n
 
 
 @_kernel
 def _moment_sums(valid: np.ndarray, lo: int, hi: int, cc: int, out: np.ndarray) -> None:
     """out = (Σ v, Σ v·q, Σ v·q²) over the even columns of [lo, hi), q = column − cc, v = valid.
 
-    Summed as integers (exact, and without float adds' latency), returned as floats."""
+    Summed as integers (exact in any order), returned as floats."""
     n = 0
     m1 = 0
     m2 = 0
