@@ -15,7 +15,12 @@ Why it is built this way:
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
   deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
   zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
-  Zeros keep being sent every cycle, which also feeds the controllers' own command watchdog.
+- A new command goes out at the next tick (at most every `COMMAND_MIN_GAP_S`); an unchanged one,
+  zeros included, is repeated at `can.rate_hz`. The controller changes its command at 20 Hz, and
+  re-sending the same four values at 100 Hz was half the bus's frames for nothing; the repeat
+  keeps feeding the controllers' own command watchdog (`roboteq.watchdog_s`) and restores a
+  command a rebooted controller lost. A command download that is aborted or never answered
+  goes out again at the next tick.
 - Readings are stamped with the bus's receive time (socketcan: the kernel's, on the same clock as
   the node), not with the drain that finds them: a tick held up by a flood of commands or the
   scheduler would otherwise misdate wheel speeds and headings by its lateness, and the localizer's
@@ -57,6 +62,9 @@ NS = 1_000_000_000
 # deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
 # (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
 DEADMAN_MARGIN_S = 0.08
+# A changed command waits at least this long after the previous one: a flood of varying cmd/wheels
+# costs the bus no more than the former fixed 100 Hz cycle did.
+COMMAND_MIN_GAP_S = 0.01
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
 ERRORS_BEFORE_REOPEN = 5  # consecutive send/receive failures before the bus is closed and reopened
@@ -112,6 +120,7 @@ class CanNode(Node):
         self._cmd_lo, self._cmd_hi = self.profile.command_limits()
         self._hold_ns = int(max(c.deadman_s - DEADMAN_MARGIN_S, c.deadman_s / 2) * NS)
         self._cmd_period_ns = int(NS / c.rate_hz)
+        self._cmd_gap_ns = int(COMMAND_MIN_GAP_S * NS)
         self._fb_period_ns = int(NS / config.odometry.rate_hz)
         self._sdo_timeout_ns = int(r.sdo_timeout_s * NS)
         self._silent_ns = int(r.silent_s * NS)
@@ -138,6 +147,8 @@ class CanNode(Node):
         self._cmd_ref_ns: int | None = None  # the last accepted command's time (its stamp)
         self._estop = False
         self._moving = False  # what the last command cycle sent: non-zero or not
+        self._cmd_changed = False  # a command the controllers have not been sent yet (or lost)
+        self._last_cycle_ns: int | None = None
         self._next_cmd_ns = 0
         self._next_fb_ns = 0
         self._fb_outstanding = False
@@ -183,6 +194,8 @@ class CanNode(Node):
             self.ctx.count("cmd_during_estop")
             return
         left, right = self._clamp_speed(msg.left_m_s), self._clamp_speed(msg.right_m_s)
+        if (left, right) != self._cmd_m_s or not self._active(now):
+            self._cmd_changed = True
         self._cmd_m_s = (left, right)
         self._cmd_ref_ns = ref
 
@@ -236,8 +249,11 @@ class CanNode(Node):
         ):
             self._clock_stepped_back(now)
         moving = self._active(now)
-        if now >= self._next_cmd_ns or (self._moving and not moving):
-            # A stop (deadman expiry) goes out at once, not at the next cycle.
+        changed_due = self._cmd_changed and (
+            self._last_cycle_ns is None or now - self._last_cycle_ns >= self._cmd_gap_ns
+        )
+        # A stop (deadman expiry) goes out at once, a new command at the first tick the gap allows.
+        if now >= self._next_cmd_ns or (self._moving and not moving) or changed_due:
             self._command_cycle(now)
         if now >= self._next_fb_ns:
             self._query_speeds(now)
@@ -253,9 +269,11 @@ class CanNode(Node):
         self._update_health(now)
 
     def _command_cycle(self, now: int) -> None:
-        """This cycle's commands, once: the next cycle is due a period later."""
+        """This cycle's commands, once: the repeat is due a period later."""
+        self._cmd_changed = False
+        self._last_cycle_ns = now
         self._send_commands(now)
-        self._next_cmd_ns = max(self._next_cmd_ns + self._cmd_period_ns, now + 1)
+        self._next_cmd_ns = now + self._cmd_period_ns
 
     def _clock_stepped_back(self, now: int) -> None:
         """Re-anchor every time the cycle keeps on the new time base (the clock stepped back).
@@ -265,6 +283,7 @@ class CanNode(Node):
         """
         self.ctx.count("clock_steps")
         self._next_cmd_ns = self._next_fb_ns = now
+        self._last_cycle_ns = None
         self._last_odom_ns = None
         self._fb_outstanding = False
         for k in self._controllers.values():
@@ -302,7 +321,8 @@ class CanNode(Node):
             for side in SIDES:
                 sub = r.channels[side]
                 raw = self.profile.var(r.command_index, sub).encode_raw(wanted[side])
-                self._send_sdo(k, r.command_index, sub, raw, now)
+                if not self._send_sdo(k, r.command_index, sub, raw, now):
+                    self._cmd_changed = True  # not on the bus: again at the next tick
         self.ctx.set_detail("cmd_left", wanted["left"])
         self.ctx.set_detail("cmd_right", wanted["right"])
 
@@ -334,14 +354,16 @@ class CanNode(Node):
                     if k.first_request_ns is None:
                         k.first_request_ns = now
 
-    def _send_sdo(self, k: _Controller, index: int, sub: int, raw: bytes, now: int) -> None:
+    def _send_sdo(self, k: _Controller, index: int, sub: int, raw: bytes, now: int) -> bool:
         msg = can.Message(
             arbitration_id=SDO_RX_BASE + k.node_id, data=sdo_download(index, sub, raw), is_extended_id=False
         )
-        if self._send(msg):
-            k.pending[(index, sub)] = now
-            if k.first_request_ns is None:
-                k.first_request_ns = now
+        if not self._send(msg):
+            return False
+        k.pending[(index, sub)] = now
+        if k.first_request_ns is None:
+            k.first_request_ns = now
+        return True
 
     def _expire(self, now: int) -> None:
         for k in self._controllers.values():
@@ -349,6 +371,8 @@ class CanNode(Node):
             for key in late:
                 del k.pending[key]
                 self.ctx.count("sdo_timeouts")
+                if key[0] == self.profile.roboteq.command_index:
+                    self._cmd_changed = True  # the controller may not have it: send it again
 
     # -- receiving ---------------------------------------------------------------------------
     def _drain(self, now: int) -> None:
@@ -412,6 +436,8 @@ class CanNode(Node):
         r = self.profile.roboteq
         if ans.kind == "abort":
             self.ctx.count(f"sdo_aborts:{k.name}")
+            if ans.index == r.command_index:
+                self._cmd_changed = True  # refused: again at the next tick (at most every 10 ms)
             self.ctx.set_detail(
                 f"last_abort:{k.name}", f"0x{ans.index:04X}:{ans.subindex} 0x{ans.abort_code:08X}"
             )

@@ -166,7 +166,8 @@ class CanConfig(Section):
     back_node_id: Annotated[int, msgspec.Meta(ge=1, le=127)] = 2
     compass_base_id: Annotated[int, msgspec.Meta(ge=0, le=0x7FF)] = 0x100
     deadman_s: Pos = 0.25
-    rate_hz: Pos = 100.0
+    # How often an unchanged motor command is repeated (a new one goes out at the next poll).
+    rate_hz: Pos = 20.0
     # How often the driver services the bus (non-blocking reads, SDO timeouts, deadman checks).
     poll_hz: Pos = 200.0
     # CAN profile YAML (ids, scalings, wiring: drivers/saturn_can.yaml); empty: the packaged one.

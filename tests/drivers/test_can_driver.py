@@ -69,6 +69,51 @@ def test_commands_are_clamped_to_the_eds_limits_when_the_speed_limit_allows_more
         r.close()
 
 
+def command_cycles(rig: Rig, ticks: int, wheels=None) -> list[int]:
+    """Per tick, how many motor-command downloads went out; `wheels(i)` is delivered before tick i."""
+    out = []
+    for i in range(ticks):
+        if wheels is not None:
+            left, right = wheels(i)
+            rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns, left_m_s=left, right_m_s=right))
+        rig.tick()
+        out.append(sum(1 for _, index, _, _ in sdo_writes(rig.frames()) if index == CMD))
+    return out
+
+
+def test_a_new_command_goes_out_at_the_next_tick_and_an_unchanged_one_at_the_repeat_rate(rig: Rig) -> None:
+    rig.frames()
+    sent = command_cycles(rig, 1, lambda i: (0.3, 0.3))
+    assert sent == [4]  # all four channels, at the first tick after the command arrived
+    # The same command again every tick (fresh stamps: the deadman is fed): repeated at can.rate_hz
+    # (20 Hz: every 10th tick of 5 ms), not re-sent each time it arrives.
+    sent = command_cycles(rig, 40, lambda i: (0.3, 0.3))
+    assert [i for i, n in enumerate(sent) if n] == [9, 19, 29, 39] and set(sent) == {0, 4}
+
+
+def test_changed_commands_go_out_at_most_every_10_ms(rig: Rig) -> None:
+    rig.frames()
+    # A different command every 5 ms tick: half of them wait for the next one (the bus carries at
+    # most 100 command cycles a second), and the last one wanted is what goes out.
+    sent = command_cycles(rig, 40, lambda i: (0.1 + 0.01 * i, 0.2))
+    assert sent == [4, 0] * 20
+    rig.tick()  # the last one (tick 39's) goes out 10 ms after the one before
+    assert commands(rig.frames())[(1, 1)] == round((0.1 + 0.01 * 39) / M_S_PER_RPM)
+
+
+def test_a_refused_command_is_sent_again_at_the_next_tick(rig: Rig) -> None:
+    rig.frames()
+    rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns, left_m_s=0.3, right_m_s=0.3))
+    rig.tick()
+    for m in rig.frames():
+        if m.arbitration_id == 0x601 and m.data[0] == 0x23:
+            _, index, sub = struct.unpack_from("<BHB", bytes(m.data))
+            rig.send(0x581, struct.pack("<BHBL", 0x80, index, sub, 0x08000020))  # cannot be stored
+    rig.tick(2)  # the abort is read at the first tick, the 10 ms gap passes at the second
+    assert (1, 1) in commands(rig.frames())  # long before the 50 ms repeat
+    assert rig.detail("sdo_aborts:front") >= 1
+
+
 def test_deadman_stops_within_250_ms_of_the_last_command(rig: Rig) -> None:
     rig.frames()  # the start-up zeros
     t_cmd = rig.t_ns
@@ -114,7 +159,7 @@ def test_deadman_zeros_go_out_before_a_backlog_is_drained(rig: Rig) -> None:
 def test_a_stale_command_is_not_obeyed(rig: Rig) -> None:
     rig.frames()
     rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns - 300 * MS, left_m_s=0.4, right_m_s=0.4))
-    rig.tick(3)
+    rig.tick(11)  # 55 ms: past the 50 ms repeat of the start-up zeros (can.rate_hz 20)
     assert set(commands(rig.frames()).values()) == {0}
     assert rig.detail("stale_cmd") == 1
 
@@ -128,7 +173,7 @@ def test_estop_zeroes_latches_shutdown_and_ignores_commands_until_released(rig: 
     assert set(commands(frames).values()) == {0}
     assert {(n, i) for n, i, _, _ in sdo_writes(frames) if i == EX} == {(1, EX), (2, EX)}
     rig.deliver("cmd/wheels", WheelCommand(stamp_ns=rig.t_ns, left_m_s=0.4, right_m_s=0.4))
-    rig.tick(4)
+    rig.tick(11)  # past the 50 ms repeat: zeros again, not the command
     assert set(commands(rig.frames()).values()) == {0}
     assert rig.detail("cmd_during_estop") == 1
     assert rig.host.status == "estop"
