@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -21,6 +22,8 @@ class Bench:
     help: str
     run: Callable[[argparse.Namespace], dict[str, Any]]
     add_arguments: Callable[[argparse.ArgumentParser], None] = field(default=lambda parser: None)
+    # Whether `run` reads --config/--set (args.config, args.overrides); if not, they are refused.
+    uses_config: bool = False
 
 
 def _benches() -> dict[str, Any]:
@@ -68,6 +71,9 @@ def _run(args: argparse.Namespace) -> int:
         parser.add_argument("--quick", action="store_true")
     own = parser.parse_args(args.extra)
     merged = argparse.Namespace(**{**vars(args), **vars(own)})
+    if not bench.uses_config and (getattr(merged, "config", None) or getattr(merged, "overrides", None)):
+        print(f"tileloc bench {args.name}: --config/--set are not used by this benchmark", file=sys.stderr)
+        return 2
     figures = bench.run(merged)
     print(json.dumps(figures) if merged.json else format_table(figures))
     return 0

@@ -40,8 +40,11 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
 
     logging.getLogger("canopen").setLevel(logging.WARNING)
     duration_s = args.duration if args.duration else (10.0 if args.quick else 60.0)
-    overrides = ["camera.width=640", "camera.height=480", "camera.fps=30"]
-    config = sim_config(args.scenario, None, overrides, duration_s=duration_s, seed=args.seed)
+    # The camera, then the user's --set (which may change it: the target is for this one).
+    overrides = ["camera.width=640", "camera.height=480", "camera.fps=30", *getattr(args, "overrides", [])]
+    config = sim_config(
+        args.scenario, getattr(args, "config", None), overrides, duration_s=duration_s, seed=args.seed
+    )
     full_names, notes = node_set(config)
     figures: dict[str, Any] = {"scenario": args.scenario, "duration_s": duration_s, "notes": "; ".join(notes)}
     figures["full"] = _one(config, full_names)
@@ -63,5 +66,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 BENCH = Bench(
-    help="real-time factor of the fast simulator at 640x480, 30 fps", run=_run, add_arguments=_add_arguments
+    help="real-time factor of the fast simulator at 640x480, 30 fps",
+    run=_run,
+    add_arguments=_add_arguments,
+    uses_config=True,
 )

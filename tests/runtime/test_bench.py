@@ -1,0 +1,27 @@
+"""`tileloc bench`: the common options reach the benchmarks that read a config, and are refused by
+those that do not (rather than silently ignored)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def _tileloc(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "tileloc.runtime.cli", *args], capture_output=True, text=True, timeout=240
+    )
+
+
+def test_bench_sim_applies_set_overrides() -> None:
+    out = _tileloc("bench", "--set", "camera.fps=10", "--json", "sim", "--duration", "1")
+    assert out.returncode == 0, out.stderr
+    figures = json.loads(out.stdout)
+    assert figures["full"]["frames"] == 10 and figures["sim_only"]["frames"] == 10
+
+
+def test_a_benchmark_without_a_config_refuses_set() -> None:
+    out = _tileloc("bench", "--set", "camera.fps=10", "vision")
+    assert out.returncode == 2
+    assert "--config/--set are not used by this benchmark" in out.stderr
