@@ -35,6 +35,9 @@ def _one(config: Any, names: list[str] | None) -> dict[str, Any]:
 
 
 def _run(args: argparse.Namespace) -> dict[str, Any]:
+    from tileloc.sim.commands import spin_opencv_workers
+
+    spin_opencv_workers()  # as `tileloc sim --fast` does
     from tileloc.sim.run import node_set
     from tileloc.sim.scenario import sim_config
 

@@ -4,10 +4,37 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import Any
 
 from tileloc.runtime.cli import Command
+
+# OpenCV's own thread pool (its pthreads backend, the one opencv-python ships) reads this once, when
+# cv2 loads: how many times a worker thread polls for the next parallel loop before it sleeps.
+_OPENCV_SPIN = ("OPENCV_THREAD_POOL_ACTIVE_WAIT_WORKER", "1000000")
+
+
+def spin_opencv_workers() -> bool:
+    """Keep OpenCV's worker thread polling between parallel loops: for `--fast`, before cv2 loads.
+
+    The lockstep runs every node on one thread, so OpenCV's second thread is idle between two of
+    its calls (the render's warp, the vision's) and had fallen asleep by the next one; waking it
+    took 0.1-0.2 ms a frame here (the render's warp: 430-600 µs after 3 ms of other work, 355-415
+    polling, 370-410 back to back). Only the fast mode, which has the machine to itself: in real
+    time the nodes share the cores and run one OpenCV thread each (one_opencv_thread). False, and
+    nothing done, when cv2 was already loaded; the setting is not passed on to child processes.
+    """
+    if "cv2" in sys.modules:
+        return False
+    name, value = _OPENCV_SPIN
+    added = name not in os.environ
+    os.environ.setdefault(name, value)
+    import cv2  # noqa: F401  (the pool reads the setting now)
+
+    if added:
+        del os.environ[name]
+    return True
 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
@@ -54,6 +81,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
 
 
 def _run_sim(args: argparse.Namespace) -> int:
+    if args.fast:
+        spin_opencv_workers()
     from tileloc.sim import eval as ev
     from tileloc.sim.run import node_set, print_progress, run_fast, run_realtime
     from tileloc.sim.scenario import sim_config
