@@ -3,7 +3,8 @@
 Two figures, so a slow run can be placed: the whole node set (sim, can, localizer, controller,
 as `tileloc sim --fast` runs it), and the simulator alone (world, camera, CAN emulator and driver,
 scripted drive: no vision, no localizer). The machine is shared, so CPU time is reported beside
-wall time; the real-time factor is simulated seconds per wall second.
+wall time, and each set runs `--repeat` times, interleaved: its figures are those of the median
+run, with every run's real-time factor (simulated seconds per wall second) beside them.
 """
 
 from __future__ import annotations
@@ -49,13 +50,41 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         args.scenario, getattr(args, "config", None), overrides, duration_s=duration_s, seed=args.seed
     )
     full_names, notes = node_set(config)
-    figures: dict[str, Any] = {"scenario": args.scenario, "duration_s": duration_s, "notes": "; ".join(notes)}
-    figures["full"] = _one(config, full_names)
     sim_only = ["sim", "can", "drive"] if config.sim.sensors == "can" else ["sim", "drive"]
-    figures["sim_only"] = _one(config, sim_only)
+    repeat = args.repeat if args.repeat else (1 if args.quick else 3)
+    # Interleaved, so that a slow spell of a shared machine falls on both sets alike.
+    runs: dict[str, list[dict[str, Any]]] = {"full": [], "sim_only": []}
+    for _ in range(repeat):
+        runs["full"].append(_one(config, full_names))
+        runs["sim_only"].append(_one(config, sim_only))
+    figures: dict[str, Any] = {
+        "scenario": args.scenario,
+        "duration_s": duration_s,
+        "runs": repeat,
+        "notes": "; ".join(notes),
+    }
+    for name, done in runs.items():
+        figures[name] = _median_run(done)
+    factors = sorted(r["real_time_factor"] for r in runs["full"])
     figures["real_time_factor"] = figures["full"]["real_time_factor"]
+    figures["real_time_factor_range"] = [factors[0], factors[-1]]
     figures["target"] = ">= 10"
     return figures
+
+
+def _median_run(done: list[dict[str, Any]]) -> dict[str, Any]:
+    """The run of median wall time (the upper one of an even count), and every run's factor."""
+    by_wall = sorted(done, key=lambda r: r["wall_s"])
+    median = dict(by_wall[len(by_wall) // 2])
+    median["real_time_factor_runs"] = [r["real_time_factor"] for r in done]
+    return median
+
+
+def _runs(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--repeat {n}: at least one run")
+    return n
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
@@ -66,6 +95,13 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     # Also accepted after the name (`tileloc bench sim --quick`), where the bench runner passes them on.
     p.add_argument("--quick", action="store_true", default=argparse.SUPPRESS, help="10 s runs")
     p.add_argument("--seed", type=int, default=argparse.SUPPRESS, help="random seed")
+    p.add_argument(
+        "--repeat",
+        type=_runs,
+        default=0,
+        metavar="N",
+        help="runs of each node set, interleaved (default 3, --quick 1)",
+    )
 
 
 BENCH = Bench(

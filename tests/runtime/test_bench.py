@@ -14,11 +14,22 @@ def _tileloc(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_bench_sim_applies_set_overrides() -> None:
-    out = _tileloc("bench", "--set", "camera.fps=10", "--json", "sim", "--duration", "1")
+def test_bench_sim_applies_set_overrides_and_reports_every_run() -> None:
+    out = _tileloc("bench", "--set", "camera.fps=10", "--json", "sim", "--duration", "1", "--repeat", "2")
     assert out.returncode == 0, out.stderr
     figures = json.loads(out.stdout)
     assert figures["full"]["frames"] == 10 and figures["sim_only"]["frames"] == 10
+    factors = figures["full"]["real_time_factor_runs"]
+    assert (
+        figures["runs"] == 2 and len(factors) == 2 and len(figures["sim_only"]["real_time_factor_runs"]) == 2
+    )
+    assert figures["real_time_factor"] in factors
+    assert figures["real_time_factor_range"] == [min(factors), max(factors)]
+
+
+def test_bench_sim_refuses_no_runs() -> None:
+    out = _tileloc("bench", "sim", "--repeat", "0")
+    assert out.returncode == 2 and "at least one run" in out.stderr
 
 
 def test_a_benchmark_without_a_config_refuses_set() -> None:
