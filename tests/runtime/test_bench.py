@@ -5,17 +5,16 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 
-def _tileloc(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "tileloc.runtime.cli", *args], capture_output=True, text=True, timeout=240
+def _run(cmd: list[str], *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=240)
+
+
+def test_bench_sim_applies_set_overrides_and_reports_every_run(tileloc_cmd: list[str]) -> None:
+    out = _run(
+        tileloc_cmd, "bench", "--set", "camera.fps=10", "--json", "sim", "--duration", "1", "--repeat", "2"
     )
-
-
-def test_bench_sim_applies_set_overrides_and_reports_every_run() -> None:
-    out = _tileloc("bench", "--set", "camera.fps=10", "--json", "sim", "--duration", "1", "--repeat", "2")
     assert out.returncode == 0, out.stderr
     figures = json.loads(out.stdout)
     assert figures["full"]["frames"] == 10 and figures["sim_only"]["frames"] == 10
@@ -27,12 +26,12 @@ def test_bench_sim_applies_set_overrides_and_reports_every_run() -> None:
     assert figures["real_time_factor_range"] == [min(factors), max(factors)]
 
 
-def test_bench_sim_refuses_no_runs() -> None:
-    out = _tileloc("bench", "sim", "--repeat", "0")
+def test_bench_sim_refuses_no_runs(tileloc_cmd: list[str]) -> None:
+    out = _run(tileloc_cmd, "bench", "sim", "--repeat", "0")
     assert out.returncode == 2 and "at least one run" in out.stderr
 
 
-def test_a_benchmark_without_a_config_refuses_set() -> None:
-    out = _tileloc("bench", "--set", "camera.fps=10", "vision")
+def test_a_benchmark_without_a_config_refuses_set(tileloc_cmd: list[str]) -> None:
+    out = _run(tileloc_cmd, "bench", "--set", "camera.fps=10", "vision")
     assert out.returncode == 2
     assert "--config/--set are not used by this benchmark" in out.stderr
