@@ -7,9 +7,12 @@ Why it is built this way:
 - Everything happens in `tick()` with non-blocking `recv`, never in a thread or a blocking call,
   so the same node runs deterministically in the lockstep executor (python-can's in-process
   `virtual` bus, the emulator polled beside it) and in real time on socketcan.
-- Motor commands are CANopen SDO writes of object 0x2000 (sub = channel, −1000..1000), speeds SDO
-  reads of 0x2103 (motor RPM): both work on an unconfigured Roboteq, where RPDO/TPDO contents would
-  need MicroBasic scripts or mapping. canopen's `SdoClient` blocks per transfer, so requests are
+- Motor commands are CANopen SDO writes of object 0x2000 (sub = channel, −1000..1000): they work
+  on an unconfigured Roboteq and each one is acknowledged. Speeds (0x2103, motor RPM) come from
+  TPDO1 where the controllers are set up to send it (`roboteq.feedback`, `tpdo_map` in the
+  profile: one frame per controller and cycle), and from SDO reads otherwise (8 frames a cycle
+  for the four wheels; the default "auto" queries a controller until its TPDO1 is heard, and
+  again whenever its TPDOs stop). canopen's `SdoClient` blocks per transfer, so requests are
   framed here (profile helpers) and answers matched by index/subindex, several in flight.
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
@@ -93,6 +96,7 @@ class _Controller:
     speed_rpm: dict[str, tuple[int, int]] = field(default_factory=dict)  # side → (rpm, read at ns)
     estop_acked: bool = False
     release_pending: bool = False
+    tpdo_ns: int | None = None  # when its last good TPDO1 arrived (node time)
 
     def silent(self, now_ns: int, silent_ns: int) -> bool:
         since = self.last_answer_ns if self.last_answer_ns is not None else self.first_request_ns
@@ -128,6 +132,23 @@ class CanNode(Node):
         self._bound_rad = config.compass.bound_rad
         self._controllers = {n: _Controller(n, i) for n, i in node_ids(config).items()}
         self._by_answer_id = {SDO_TX_BASE + k.node_id: k for k in self._controllers.values()}
+        self._feedback = r.feedback
+        self._by_tpdo_id = (
+            {}
+            if r.feedback == "sdo"
+            else {r.tpdo_cob_base + k.node_id: k for k in self._controllers.values()}
+        )
+        layout = self.profile.tpdo_layout()
+        self._tpdo_len = sum(len(var) // 8 for _, _, var, _ in layout)
+        # side → (OD variable, offset) of its speed in TPDO1
+        self._tpdo_speeds = {
+            side: next(
+                (var, off) for i, sub, var, off in layout if (i, sub) == (r.speed_index, r.channels[side])
+            )
+            for side in SIDES
+        }
+        # "auto": a controller whose TPDOs stopped this long ago is queried again.
+        self._tpdo_silent_ns = 3 * self._fb_period_ns
         self._sbg = self.profile.sbg_frames(c.compass_base_id)
         self._sbg_handlers = {
             "SBG_ECAN_MSG_EKF_EULER": self._on_euler,
@@ -293,6 +314,8 @@ class CanNode(Node):
                 k.last_answer_ns = min(k.last_answer_ns, now)
             if k.first_request_ns is not None:
                 k.first_request_ns = min(k.first_request_ns, now)
+            if k.tpdo_ns is not None:
+                k.tpdo_ns = min(k.tpdo_ns, now)
 
     def _active(self, now: int) -> bool:
         """Whether the robot may move now: a fresh command and no estop (the deadman)."""
@@ -334,12 +357,23 @@ class CanNode(Node):
         for k in self._controllers.values():
             self._send_sdo(k, self.profile.roboteq.release_index, 0, b"\x01", now)
 
+    def _on_tpdo_feed(self, k: _Controller, now: int) -> bool:
+        """Whether `k`'s speeds come from its TPDOs now (else they are queried)."""
+        if self._feedback != "auto":
+            return self._feedback == "tpdo"
+        return k.tpdo_ns is not None and 0 <= now - k.tpdo_ns <= self._tpdo_silent_ns
+
     def _query_speeds(self, now: int) -> None:
+        queried = [k for k in self._controllers.values() if not self._on_tpdo_feed(k, now)]
+        for k in self._controllers.values():
+            self.ctx.set_detail(f"feedback_{k.name}", "sdo" if k in queried else "tpdo")
+        if not queried:
+            return
         if self._fb_outstanding:
             self.ctx.count("odometry_incomplete")  # last cycle's four readings never all arrived
         self._fb_outstanding = True
         r = self.profile.roboteq
-        for k in self._controllers.values():
+        for k in queried:
             for side in SIDES:
                 key = (r.speed_index, r.channels[side])
                 if key not in k.pending:
@@ -415,6 +449,10 @@ class CanNode(Node):
         if k is not None:
             self._on_sdo_answer(k, bytes(msg.data), now, self._received_ns(msg, now)[0])
             return
+        k = self._by_tpdo_id.get(cid)
+        if k is not None:
+            self._on_tpdo(k, bytes(msg.data), now, self._received_ns(msg, now)[0])
+            return
         m = self._sbg.get(cid)
         if m is not None:
             self._on_sbg(m, bytes(msg.data), now, *self._received_ns(msg, now))
@@ -462,6 +500,24 @@ class CanNode(Node):
             self.ctx.count(f"bad_value:speed_{k.name}")
             return
         k.speed_rpm[side] = (rpm, rx_ns)
+        self._maybe_publish_odometry()
+
+    def _on_tpdo(self, k: _Controller, payload: bytes, now: int, rx_ns: int) -> None:
+        """TPDO1 of `k`: both channels' speeds at once, read when it was sent."""
+        if len(payload) != self._tpdo_len:
+            self.ctx.count(f"bad_frame:tpdo_{k.name}")
+            return
+        r = self.profile.roboteq
+        readings = {}
+        for side, (var, off) in self._tpdo_speeds.items():
+            rpm = int(var.decode_raw(payload[off : off + len(var) // 8]))
+            if abs(rpm) > r.max_feedback_rpm:
+                self.ctx.count(f"bad_value:speed_{k.name}")
+                return
+            readings[side] = (rpm, rx_ns)
+        k.speed_rpm.update(readings)
+        k.last_answer_ns = k.tpdo_ns = now
+        self._bus_off = False
         self._maybe_publish_odometry()
 
     def _maybe_publish_odometry(self) -> None:

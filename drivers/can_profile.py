@@ -34,6 +34,8 @@ SBG_DEFAULT_BASE_ID = 0x100
 # CANopen SDO (CiA 301): request on 0x600 + node, answer on 0x580 + node, 8-byte payloads.
 SDO_RX_BASE = 0x600
 SDO_TX_BASE = 0x580
+TPDO1_BASE = 0x180  # CiA 301 predefined connection set: TPDO1 on 0x180 + node
+FEEDBACK_MODES = ("auto", "sdo", "tpdo")
 SDO_HEAD = struct.Struct("<BHB")
 SDO_ABORT = struct.Struct("<BHBL")
 CCS_DOWNLOAD = 1  # client command specifiers (top 3 bits of byte 0)
@@ -62,6 +64,12 @@ class RoboteqProfile:
     sdo_timeout_s: float
     silent_s: float
     max_feedback_rpm: float
+    # Speed feedback (see saturn_can.yaml): "sdo" queries, "tpdo" frames, or "auto" (either).
+    feedback: str = "auto"
+    tpdo_cob_base: int = TPDO1_BASE
+    # The objects TPDO1 carries, in order: (index, subindex); sizes come from the EDS.
+    tpdo_map: tuple[tuple[int, int], ...] = ()
+    tpdo_configured: bool = False  # (emulator) the controllers send TPDO1 every 1/odometry.rate_hz
 
 
 @dataclass(frozen=True)
@@ -117,6 +125,15 @@ class CanProfile:
     def wheel_to_rpm(self, v_m_s: float, side: str, wheel_radius_m: float) -> float:
         return self.roboteq.sign[side] * v_m_s / self.m_s_per_rpm(wheel_radius_m)
 
+    def tpdo_layout(self) -> list[tuple[int, int, Any, int]]:
+        """TPDO1's objects as (index, subindex, OD variable, byte offset in the frame)."""
+        out, offset = [], 0
+        for index, sub in self.roboteq.tpdo_map:
+            var = self.od[index][sub]
+            out.append((index, sub, var, offset))
+            offset += len(var) // 8
+        return out
+
     def var(self, index: int, subindex: int = 0) -> Any:
         obj = self.od[index]
         return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
@@ -162,6 +179,7 @@ def load_profile_file(path: str) -> CanProfile:
         sdo_timeout_s=_get(tree, "roboteq.sdo_timeout_s", p),
         silent_s=_get(tree, "roboteq.silent_s", p),
         max_feedback_rpm=_get(tree, "roboteq.max_feedback_rpm", p),
+        **_tpdo_keys(tree, p, r["channels"]),
     )
     sbg = SbgProfile(
         heading_sign=_get(tree, "sbg.heading_sign", p),
@@ -187,6 +205,20 @@ def load_profile_file(path: str) -> CanProfile:
                 od[index][roboteq.channels[s]]
             except (KeyError, TypeError):
                 raise ProfileError(f"{eds}: no object 0x{index:04X} sub {roboteq.channels[s]}") from None
+    size = 0
+    for index, sub in roboteq.tpdo_map:
+        try:
+            size += len(od[index][sub]) // 8
+        except (KeyError, TypeError):
+            raise ProfileError(f"{p}: roboteq.tpdo_map: no object 0x{index:04X} sub {sub} in {eds}") from None
+    if size > 8:
+        raise ProfileError(f"{p}: roboteq.tpdo_map: {size} bytes, a TPDO carries at most 8")
+    wanted = {(roboteq.speed_index, roboteq.channels[s]) for s in SIDES}
+    if not wanted <= set(roboteq.tpdo_map):
+        raise ProfileError(
+            f"{p}: roboteq.tpdo_map must carry the speed of both channels "
+            f"({', '.join(f'[0x{i:04X}, {s}]' for i, s in sorted(wanted))})"
+        )
     for name in (
         "SBG_ECAN_MSG_EKF_EULER",
         "SBG_ECAN_MSG_EKF_ORIENTATION_ACC",
@@ -198,6 +230,32 @@ def load_profile_file(path: str) -> CanProfile:
         except KeyError:
             raise ProfileError(f"{dbc}: no message {name}") from None
     return CanProfile(path=p, roboteq=roboteq, sbg=sbg, db=db, od=od)
+
+
+def _tpdo_keys(tree: dict[str, Any], p: Path, channels: dict[str, int]) -> dict[str, Any]:
+    """The optional TPDO keys; a profile written before them gets "auto" over the speed objects."""
+    rob = tree.get("roboteq") if isinstance(tree.get("roboteq"), dict) else {}
+    feedback = str(rob.get("feedback", "auto"))
+    if feedback not in FEEDBACK_MODES:
+        raise ProfileError(f"{p}: roboteq.feedback = {feedback!r}: choose one of {', '.join(FEEDBACK_MODES)}")
+    speed = _get(tree, "roboteq.speed_index", p, int)
+    raw_map = rob.get("tpdo_map", [[speed, channels[s]] for s in SIDES])
+    try:
+        tpdo_map = tuple((int(i), int(s)) for i, s in raw_map)
+    except (TypeError, ValueError):
+        raise ProfileError(
+            f"{p}: roboteq.tpdo_map = {raw_map!r}: a list of [index, subindex] pairs"
+        ) from None
+    out: dict[str, Any] = {"feedback": feedback, "tpdo_map": tpdo_map}
+    if "tpdo_cob_base" in rob:
+        out["tpdo_cob_base"] = _get(tree, "roboteq.tpdo_cob_base", p, int)
+    if "tpdo_configured" in rob:
+        if not isinstance(rob["tpdo_configured"], bool):
+            raise ProfileError(
+                f"{p}: roboteq.tpdo_configured = {rob['tpdo_configured']!r} is not true or false"
+            )
+        out["tpdo_configured"] = rob["tpdo_configured"]
+    return out
 
 
 def load_profile(config: Config) -> CanProfile:

@@ -23,6 +23,18 @@ roboteq:
   sdo_timeout_s: 0.05        # an SDO answer later than this counts as lost
   silent_s: 0.3              # no SDO answer at all for this long: the controller is reported silent
   max_feedback_rpm: 1500     # speed readings beyond this are implausible: dropped and counted
+  # Speed feedback. "sdo": the driver queries speed_index every 1/odometry.rate_hz (works on any
+  # controller: 8 frames per cycle for the four wheels). "tpdo": each controller sends TPDO1 by
+  # itself (2 frames per cycle, no request, no answer to match), which needs the controllers set
+  # up in Roborun+ (firmware 2.1 or later): TPDO1 mapped to the objects of tpdo_map, send rate
+  # (CTPS) = 1/odometry.rate_hz. "auto": queries until a controller's TPDO1 is heard, then its
+  # TPDOs alone, and queries again whenever they stop for 3 periods.
+  feedback: auto
+  tpdo_cob_base: 0x180       # TPDO1 = 0x180 + node id (CiA 301)
+  tpdo_map: [[0x2103, 1], [0x2103, 2]]   # TPDO1: encoder speed ch1, ch2 (S32 each: 8 bytes)
+  # (emulator) Whether the controllers are set up to send TPDO1 (every 1/odometry.rate_hz); false:
+  # they send none and are read by queries, as unconfigured ones would be.
+  tpdo_configured: true
 
 sbg:
   # SBG yaw is in NED (clockwise from north, z down); tileloc headings turn counter-clockwise:

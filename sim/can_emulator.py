@@ -242,6 +242,12 @@ class SaturnCanEmulator:
         self._next_compass_ns = start_ns
         self._next_status_ns = start_ns
         self._next_error_ns: int | None = None
+        # TPDO1 of each controller, if the profile says they are set up to send it (at the odometry
+        # rate: the controllers' CTPS matches the driver's odometry.rate_hz).
+        r = self.profile.roboteq
+        self._tpdo_period_ns = int(NS / config.odometry.rate_hz) if r.tpdo_configured else 0
+        self._next_tpdo_ns = start_ns
+        self._tpdo_ids = {r.tpdo_cob_base + k.node.id: k for k in self.controllers.values()}
         self._delayed: list[tuple[int, int, can.Message]] = []
         self._order = itertools.count()
         self.heading_valid = True
@@ -249,7 +255,7 @@ class SaturnCanEmulator:
 
     def start_at(self, t_ns: int) -> None:
         """Begin the device clock at `t_ns` (the simulator's world starts after its slow setup)."""
-        self.now_ns = self._next_compass_ns = self._next_status_ns = t_ns
+        self.now_ns = self._next_compass_ns = self._next_status_ns = self._next_tpdo_ns = t_ns
 
     # -- the device side of SDO ----------------------------------------------------------------
     def _on_write(self, k: _Controller, index: int, subindex: int, od: Any, data: bytes) -> None:
@@ -344,6 +350,10 @@ class SaturnCanEmulator:
                 self._next_error_ns += int(NS / f.error_frame_hz)
         else:
             self._next_error_ns = None
+        if self._tpdo_period_ns and self._next_tpdo_ns <= now:
+            while self._next_tpdo_ns <= now:  # one frame for this instant, as for the compass
+                self._next_tpdo_ns += self._tpdo_period_ns
+            self._send_tpdos()
         if "compass" in f.silent:
             self._next_compass_ns = max(self._next_compass_ns, now)
             return
@@ -371,6 +381,14 @@ class SaturnCanEmulator:
             self._emit_sbg(self._acc, {"ROLL_ACC": sigma, "PITCH_ACC": sigma, "YAW_ACC": min(sigma, 3.14)})
             self._emit_sbg(self._euler, {"ROLL": 0.0, "PITCH": 0.0, "YAW": yaw})
 
+    def _send_tpdos(self) -> None:
+        """Each controller's TPDO1: its mapped objects read now, as an SDO upload would read them."""
+        for cob_id, k in self._tpdo_ids.items():
+            if k.name in self.faults.silent:
+                continue
+            data = b"".join(k.node.get_data(i, sub) for i, sub in self.profile.roboteq.tpdo_map)
+            self._emit(cob_id, data)
+
     def _emit_sbg(self, m: Any, values: dict[str, float]) -> None:
         self._emit(self._ids[m.name], m.encode(values, strict=True))
 
@@ -386,6 +404,8 @@ class SaturnCanEmulator:
         b = bytearray(data)
         if can_id == self._ids["SBG_ECAN_MSG_EKF_EULER"]:
             b[4:6] = (0x7FFF).to_bytes(2, "little")  # yaw 3.2767 rad: beyond ±π
+        elif can_id in self._tpdo_ids:  # every mapped object absurd (a speed of 0x7F7F7F7F)
+            b[:] = b"\x7f" * len(b)
         elif len(b) == 8 and b[0] >> 5 == 2:  # an SDO upload answer: an absurd speed
             b[4:8] = (0x7FFFFFFF).to_bytes(4, "little")
         else:
@@ -417,6 +437,8 @@ class SaturnCanEmulator:
     def next_due_ns(self) -> int:
         """When the emulator next has something to send on its own (for a real-time loop)."""
         due = [self._next_compass_ns, self._next_status_ns]
+        if self._tpdo_period_ns:
+            due.append(self._next_tpdo_ns)
         if self._next_error_ns is not None:
             due.append(self._next_error_ns)
         if self._delayed:

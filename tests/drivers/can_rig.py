@@ -10,7 +10,7 @@ from typing import Any
 import can
 
 from tileloc.drivers.can import CanNode
-from tileloc.drivers.can_profile import load_profile
+from tileloc.drivers.can_profile import PACKAGED_PROFILE, load_profile
 from tileloc.runtime.config import load_config
 from tileloc.runtime.messages import encode
 from tileloc.runtime.node import NodeHost
@@ -68,6 +68,23 @@ class Rig:
     def close(self) -> None:
         self.host.stop()
         self.dev.shutdown()
+
+
+def profile_copy(tmp_path: Any, **keys: str) -> str:
+    """The packaged CAN profile with `keys` of its roboteq section set to these YAML values (its
+    DBC and EDS named by absolute path), for `can.profile=`."""
+    lines = []
+    for line in PACKAGED_PROFILE.read_text().splitlines():
+        key = line.strip().split(":", 1)[0]
+        if line.startswith("  ") and key in keys:
+            line = f"  {key}: {keys[key]}"
+        elif line.startswith(("dbc:", "eds:")):
+            name, file = line.split("#")[0].split(":")
+            line = f"{name}: {PACKAGED_PROFILE.parent / file.strip()}"
+        lines.append(line)
+    out = tmp_path / "profile.yaml"
+    out.write_text("\n".join(lines) + "\n")
+    return str(out)
 
 
 def sdo_writes(frames: list[can.Message]) -> list[tuple[int, int, int, int]]:

@@ -7,7 +7,7 @@ import struct
 
 import can
 import pytest
-from can_rig import MS, Rig, answer, sdo_reads, sdo_writes
+from can_rig import MS, Rig, answer, profile_copy, sdo_reads, sdo_writes
 
 from tileloc.runtime.messages import Estop, WheelCommand
 
@@ -241,6 +241,106 @@ def test_a_silent_controller_is_reported_and_stops_odometry(rig: Rig) -> None:
     assert rig.detail("sdo_timeouts") > 0
     assert rig.detail("odometry_incomplete") > 0
     assert rig.host.status in ("degraded",)
+
+
+def tpdo(rig: Rig, node: int, left_rpm: int, right_rpm: int) -> None:
+    """A controller's TPDO1 as the packaged tpdo_map has it: speed ch1, ch2 (S32 each)."""
+    rig.send(0x180 + node, struct.pack("<ii", left_rpm, right_rpm))
+
+
+def speed_reads(frames: list[can.Message]) -> set[int]:
+    """The nodes whose speeds `frames` query."""
+    return {n for n, i, _ in sdo_reads(frames) if i == SPEED}
+
+
+def test_tpdo_speeds_become_odometry_and_end_the_queries(rig: Rig) -> None:
+    rig.tick()
+    assert speed_reads(rig.frames()) == {1, 2}  # auto: nothing heard yet, so it asks
+    queried = set()
+    for i in range(40):  # 200 ms; the controllers send TPDO1 every 20 ms (odometry.rate_hz 50)
+        if i % 4 == 0:
+            tpdo(rig, 1, 200, -300)  # right channel reads mirrored
+            tpdo(rig, 2, 220, -320)
+        rig.tick()
+        queried |= speed_reads(rig.frames())
+    assert queried == set()
+    odo = rig.published("sensors/odometry")
+    assert len(odo) == 10
+    o = odo[-1]
+    assert o.v_left_m_s == pytest.approx(210 * M_S_PER_RPM)
+    assert o.v_right_m_s == pytest.approx(310 * M_S_PER_RPM)
+    assert o.stamp_ns <= rig.t_ns
+    assert rig.detail("feedback_front") == "tpdo" and rig.detail("feedback_back") == "tpdo"
+    assert rig.detail("front_silent") == 0 and rig.detail("back_silent") == 0
+
+
+def test_a_controller_whose_tpdos_stop_is_queried_again(rig: Rig) -> None:
+    for i in range(20):  # 100 ms of both
+        if i % 4 == 0:
+            tpdo(rig, 1, 200, -300)
+            tpdo(rig, 2, 220, -320)
+        rig.tick()
+        answer(rig, rig.frames())
+    before = len(rig.published("sensors/odometry"))
+    queried = []
+    for i in range(40):  # 200 ms: the back controller's TPDOs have stopped
+        if i % 4 == 0:
+            tpdo(rig, 1, 200, -300)
+        rig.tick()
+        frames = rig.frames()
+        queried.append(speed_reads(frames))
+        answer(rig, frames, {(2, 1): 240, (2, 2): -340})
+    assert set().union(*queried) == {2}  # the front one still sends
+    first = next(i for i, q in enumerate(queried) if q)
+    assert 5 <= first <= 15  # after 3 silent periods (60 ms), at the next query
+    assert rig.detail("feedback_back") == "sdo" and rig.detail("feedback_front") == "tpdo"
+    odo = rig.published("sensors/odometry")
+    assert len(odo) - before >= 5  # odometry goes on, half from queries
+    assert odo[-1].v_left_m_s == pytest.approx(220 * M_S_PER_RPM)
+
+
+@pytest.mark.parametrize(
+    "payload, counter",
+    [(bytes(7), "bad_frame:tpdo_front"), (struct.pack("<ii", 99_999, 0), "bad_value:speed_front")],
+)
+def test_bad_tpdos_are_dropped_and_counted(rig: Rig, payload: bytes, counter: str) -> None:
+    rig.send(0x181, payload)
+    tpdo(rig, 2, 0, 0)
+    rig.tick()
+    assert rig.detail(counter) == 1
+    assert rig.published("sensors/odometry") == []
+    assert rig.detail("feedback_front") == "sdo"  # a bad frame says nothing about the feed
+
+
+def test_feedback_sdo_queries_and_ignores_tpdos(tmp_path) -> None:
+    r = Rig([f"can.profile={profile_copy(tmp_path, feedback='sdo')}"])
+    try:
+        reads = 0
+        for i in range(40):  # 200 ms
+            if i % 4 == 0:
+                tpdo(r, 1, 200, -300)
+            r.tick()
+            frames = r.frames()
+            reads += len([1 for _, index, _ in sdo_reads(frames) if index == SPEED])
+            answer(r, frames)
+        assert reads == pytest.approx(10 * 4, abs=4)  # odometry.rate_hz 50 × 4 wheels, as ever
+        assert r.detail("foreign_frames") == 10
+    finally:
+        r.close()
+
+
+def test_feedback_tpdo_never_queries(tmp_path) -> None:
+    r = Rig([f"can.profile={profile_copy(tmp_path, feedback='tpdo')}"])
+    try:
+        queried = set()
+        for _ in range(40):
+            r.tick()
+            frames = r.frames()
+            queried |= speed_reads(frames)
+            answer(r, frames)
+        assert queried == set() and r.published("sensors/odometry") == []
+    finally:
+        r.close()
 
 
 def sbg(rig: Rig, name: str, stamp_ns: int | None = None, **values: float) -> None:

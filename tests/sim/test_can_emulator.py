@@ -9,6 +9,7 @@ import uuid
 
 import can
 import pytest
+from can_rig import profile_copy
 
 from tileloc.drivers.can import CanNode
 from tileloc.runtime.config import load_config
@@ -116,7 +117,31 @@ def test_compass_frames_at_their_rate_carry_the_heading(dev: Dev) -> None:
     assert len(euler) == pytest.approx(50, abs=1)  # compass.rate_hz over 1 s
     yaw = struct.unpack("<hhh", bytes(euler[-1].data))[2] * 1e-4
     assert yaw == pytest.approx(-1.0, abs=1e-4)  # NED: clockwise
-    assert {m.arbitration_id for m in frames} == {0x102, 0x122, 0x132, 0x133}
+    # the SBG's four frames, and each controller's TPDO1
+    assert {m.arbitration_id for m in frames} == {0x102, 0x122, 0x132, 0x133, 0x181, 0x182}
+
+
+def test_tpdo1_carries_both_channels_speeds_at_the_set_rate(dev: Dev) -> None:
+    dev.write(2, 0x2000, 1, 400)  # back left
+    dev.write(2, 0x2000, 2, -400)  # back right, mirrored: forwards too
+    dev.run(500)  # the wheels settle
+    dev.frames()
+    dev.run(400)
+    back = [bytes(m.data) for m in dev.frames() if m.arbitration_id == 0x182]
+    assert len(back) == pytest.approx(20, abs=1)  # odometry.rate_hz 50 over 0.4 s
+    left, right = struct.unpack("<ii", back[-1])  # tpdo_map: 0x2103 sub 1, sub 2
+    assert left == pytest.approx(400, abs=1) and right == pytest.approx(-400, abs=1)
+
+
+def test_controllers_not_set_up_for_tpdo_send_none(tmp_path) -> None:
+    d = Dev([f"can.profile={profile_copy(tmp_path, tpdo_configured='false')}"])
+    try:
+        d.run(200)
+        assert not [m for m in d.frames() if 0x180 < m.arbitration_id < 0x200]
+        assert d.read(1, 0x2103, 1) is not None  # queries still answered
+    finally:
+        d.client.shutdown()
+        d.emu.bus.shutdown()
 
 
 def test_silent_devices_say_nothing(dev: Dev) -> None:
@@ -124,7 +149,7 @@ def test_silent_devices_say_nothing(dev: Dev) -> None:
     assert dev.write(1, 0x2000, 1, 100) is None
     assert dev.write(2, 0x2000, 1, 100) is not None
     dev.run(200)
-    assert not [m for m in dev.frames() if m.arbitration_id in (0x132, 0x133, 0x122)]
+    assert not [m for m in dev.frames() if m.arbitration_id in (0x132, 0x133, 0x122, 0x181)]
 
 
 def test_error_frames_at_the_asked_rate(dev: Dev) -> None:
@@ -138,9 +163,13 @@ def test_error_frames_at_the_asked_rate(dev: Dev) -> None:
 def test_corrupted_frames_are_short_or_out_of_range(dev: Dev) -> None:
     dev.emu.faults.corrupt_fraction = 1.0
     dev.run(200)
-    euler = [bytes(m.data) for m in dev.frames() if m.arbitration_id == 0x132]
+    frames = dev.frames()
+    euler = [bytes(m.data) for m in frames if m.arbitration_id == 0x132]
     assert euler and all(len(d) == 5 or struct.unpack("<hhh", d)[2] == 0x7FFF for d in euler)
     assert {len(d) for d in euler} == {5, 6}  # both kinds happen
+    tpdo = [bytes(m.data) for m in frames if m.arbitration_id == 0x181]
+    assert tpdo and {len(d) for d in tpdo} == {7, 8}
+    assert all(struct.unpack("<ii", d) == (0x7F7F7F7F,) * 2 for d in tpdo if len(d) == 8)
 
 
 def test_delayed_frames_arrive_late(dev: Dev) -> None:
