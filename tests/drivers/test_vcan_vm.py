@@ -71,6 +71,7 @@ def test_feedback_and_compass_come_back(vm_result: dict) -> None:
     assert vm_result["odometry_n"] > 10
     left, right = vm_result["odometry_last"]
     assert left == pytest.approx(0.3, abs=0.03) and right == pytest.approx(0.3, abs=0.03)
+    assert vm_result["feedback"] == ["tpdo", "tpdo"]  # the emulated controllers send TPDO1
     assert vm_result["compass_n"] > 30  # 10 Hz in the guest (see OVERRIDES) over 12 s
 
 

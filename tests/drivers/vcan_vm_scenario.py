@@ -174,6 +174,12 @@ def main() -> int:
         result["odometry_n"] = len(odo)
         result["odometry_last"] = [odo[-1].v_left_m_s, odo[-1].v_right_m_s] if odo else None
         result["compass_n"] = len(since("sensors/compass", t))
+        drive_health = health_since(t)
+        result["feedback"] = (
+            [drive_health[-1].detail.get(f"feedback_{c}") for c in ("front", "back")]
+            if drive_health
+            else None
+        )
         took = time.time() - t
         result["drive_cpu"] = {n: round((cpu_s(pid) - cpu0[n]) / took, 2) for n, pid in pids.items()}
         log(f"CPU share while driving (1.0 = one emulated CPU): {result['drive_cpu']}")
