@@ -3,8 +3,10 @@
 The real CAN driver (`tileloc.drivers.can.CanNode`) talks to this exactly as to the robot: it
 answers CANopen SDOs (each controller is a `canopen.LocalNode` built from the same `roboteq.eds`
 the driver reads), turns motor commands into wheel-speed targets for a simulated robot, reports
-the wheels' speeds back in motor RPM, and sends SBG EKF/IMU frames (encoded with cantools from
-`saturn_sbg.dbc`) at `compass.rate_hz`. It honours the controllers' own command watchdog
+the wheels' speeds back in motor RPM (answering speed queries, and in each controller's TPDO1
+every 1/`odometry.rate_hz` when the profile says they are set up for it: `roboteq.tpdo_configured`,
+`tpdo_map`), and sends SBG EKF/IMU frames (encoded with cantools from `saturn_sbg.dbc`) at
+`compass.rate_hz`. It honours the controllers' own command watchdog
 (`roboteq.watchdog_s` in the CAN profile: outputs 0 when commands stop) and their latching
 Emergency Shutdown. Faults can be injected at any time through `emulator.faults`.
 
