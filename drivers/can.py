@@ -139,7 +139,7 @@ class CanNode(Node):
             else {r.tpdo_cob_base + k.node_id: k for k in self._controllers.values()}
         )
         layout = self.profile.tpdo_layout()
-        self._tpdo_len = sum(len(var) // 8 for _, _, var, _ in layout)
+        self._tpdo_len = self.profile.tpdo_size()
         # side → (OD variable, offset) of its speed in TPDO1
         self._tpdo_speeds = {
             side: next(

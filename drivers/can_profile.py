@@ -134,6 +134,10 @@ class CanProfile:
             offset += len(var) // 8
         return out
 
+    def tpdo_size(self) -> int:
+        """TPDO1's length in bytes."""
+        return sum(len(var) // 8 for _, _, var, _ in self.tpdo_layout())
+
     def var(self, index: int, subindex: int = 0) -> Any:
         obj = self.od[index]
         return obj if isinstance(obj, canopen.objectdictionary.ODVariable) else obj[subindex]
@@ -179,7 +183,7 @@ def load_profile_file(path: str) -> CanProfile:
         sdo_timeout_s=_get(tree, "roboteq.sdo_timeout_s", p),
         silent_s=_get(tree, "roboteq.silent_s", p),
         max_feedback_rpm=_get(tree, "roboteq.max_feedback_rpm", p),
-        **_tpdo_keys(tree, p, r["channels"]),
+        **_tpdo_keys(tree, p, _get(tree, "roboteq.speed_index", p, int), r["channels"]),
     )
     sbg = SbgProfile(
         heading_sign=_get(tree, "sbg.heading_sign", p),
@@ -205,14 +209,11 @@ def load_profile_file(path: str) -> CanProfile:
                 od[index][roboteq.channels[s]]
             except (KeyError, TypeError):
                 raise ProfileError(f"{eds}: no object 0x{index:04X} sub {roboteq.channels[s]}") from None
-    size = 0
     for index, sub in roboteq.tpdo_map:
         try:
-            size += len(od[index][sub]) // 8
+            od[index][sub]
         except (KeyError, TypeError):
             raise ProfileError(f"{p}: roboteq.tpdo_map: no object 0x{index:04X} sub {sub} in {eds}") from None
-    if size > 8:
-        raise ProfileError(f"{p}: roboteq.tpdo_map: {size} bytes, a TPDO carries at most 8")
     wanted = {(roboteq.speed_index, roboteq.channels[s]) for s in SIDES}
     if not wanted <= set(roboteq.tpdo_map):
         raise ProfileError(
@@ -229,17 +230,19 @@ def load_profile_file(path: str) -> CanProfile:
             db.get_message_by_name(name)
         except KeyError:
             raise ProfileError(f"{dbc}: no message {name}") from None
-    return CanProfile(path=p, roboteq=roboteq, sbg=sbg, db=db, od=od)
+    profile = CanProfile(path=p, roboteq=roboteq, sbg=sbg, db=db, od=od)
+    if profile.tpdo_size() > 8:
+        raise ProfileError(f"{p}: roboteq.tpdo_map: {profile.tpdo_size()} bytes, a TPDO carries at most 8")
+    return profile
 
 
-def _tpdo_keys(tree: dict[str, Any], p: Path, channels: dict[str, int]) -> dict[str, Any]:
+def _tpdo_keys(tree: dict[str, Any], p: Path, speed_index: int, channels: dict[str, int]) -> dict[str, Any]:
     """The optional TPDO keys; a profile written before them gets "auto" over the speed objects."""
-    rob = tree.get("roboteq") if isinstance(tree.get("roboteq"), dict) else {}
+    rob = tree["roboteq"]  # a mapping: the required roboteq keys were read from it already
     feedback = str(rob.get("feedback", "auto"))
     if feedback not in FEEDBACK_MODES:
         raise ProfileError(f"{p}: roboteq.feedback = {feedback!r}: choose one of {', '.join(FEEDBACK_MODES)}")
-    speed = _get(tree, "roboteq.speed_index", p, int)
-    raw_map = rob.get("tpdo_map", [[speed, channels[s]] for s in SIDES])
+    raw_map = rob.get("tpdo_map", [[speed_index, channels[s]] for s in SIDES])
     try:
         tpdo_map = tuple((int(i), int(s)) for i, s in raw_map)
     except (TypeError, ValueError):
