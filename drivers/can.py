@@ -140,10 +140,12 @@ class CanNode(Node):
         )
         layout = self.profile.tpdo_layout()
         self._tpdo_len = self.profile.tpdo_size()
-        # side → (OD variable, offset) of its speed in TPDO1
+        # side → (OD variable, first byte, end) of its speed in TPDO1
         self._tpdo_speeds = {
             side: next(
-                (var, off) for i, sub, var, off in layout if (i, sub) == (r.speed_index, r.channels[side])
+                (var, off, off + len(var) // 8)
+                for i, sub, var, off in layout
+                if (i, sub) == (r.speed_index, r.channels[side])
             )
             for side in SIDES
         }
@@ -509,8 +511,8 @@ class CanNode(Node):
             return
         r = self.profile.roboteq
         readings = {}
-        for side, (var, off) in self._tpdo_speeds.items():
-            rpm = int(var.decode_raw(payload[off : off + len(var) // 8]))
+        for side, (var, start, end) in self._tpdo_speeds.items():
+            rpm = int(var.decode_raw(payload[start:end]))
             if abs(rpm) > r.max_feedback_rpm:
                 self.ctx.count(f"bad_value:speed_{k.name}")
                 return
