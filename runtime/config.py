@@ -185,6 +185,19 @@ class ZenohConfig(Section):
     config_file: str = ""
 
 
+class Ros2Config(Section):
+    """The `ros2` node (runtime/ros2_node.py): tileloc as ROS 2 topics over zenoh-bridge-ros2dds."""
+
+    # Take geometry_msgs/Twist on /<robot.id>/cmd_vel into cmd/wheels (then the node publishes
+    # cmd/wheels at rate_hz: run it instead of the controller, never beside it).
+    cmd_vel: bool = False
+    # Deadman: wheels go to zero when the newest Twist is older than this (or none came yet).
+    cmd_vel_timeout_s: Pos = 0.5
+    rate_hz: Pos = 20.0
+    # Also publish sensor_msgs/Image (9 MB/s at 640x480, 30 fps).
+    images: bool = False
+
+
 class SimCameraConfig(Section):
     """What the sim camera adds to camera.noise_std/blur_px: light, shadow, motion, exposure."""
 
@@ -237,6 +250,7 @@ class Config(Section):
     can: CanConfig = msgspec.field(default_factory=CanConfig)
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
+    ros2: Ros2Config = msgspec.field(default_factory=Ros2Config)
     # The node set `tileloc up` starts, by registered node name.
     nodes: list[str] = msgspec.field(default_factory=lambda: ["localizer", "controller"])
 

@@ -282,6 +282,7 @@ LIST = Command(
 
 
 def _record(args: argparse.Namespace) -> int:
+    from tileloc.runtime.foxglove_scene import FloorSpec
     from tileloc.runtime.recording import McapWriter
 
     config = config_from_args(args)
@@ -303,6 +304,7 @@ def _record(args: argparse.Namespace) -> int:
         image_every=args.image_every,
         image_format=args.image_format,
         metadata={"mode": "record", "robot": config.robot.id, "keys": ",".join(exprs)},
+        floor=FloorSpec.from_config(config),
     )
     for expr in exprs:
         bus.subscribe(expr, on_payload)
@@ -338,7 +340,12 @@ def _record_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (default: ^C)")
     p.add_argument("-n", "--count", type=int, default=0, help="stop after N messages")
     p.add_argument("--image-every", type=int, default=1, help="keep every Nth camera image (0: none)")
-    p.add_argument("--image-format", choices=["png", "jpeg", "raw"], default="png")
+    p.add_argument(
+        "--image-format",
+        choices=["png", "jpeg", "raw"],
+        default="png",
+        help="png: foxglove.CompressedImage, lossless (default); raw: RawImage, least CPU; jpeg: lossy",
+    )
     p.add_argument("--queue", type=int, default=4096, help="messages buffered before dropping")
     _common(p)
 

@@ -62,13 +62,14 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         default=10,
         metavar="N",
         help="keep every Nth camera frame in the recording (1: all, 0: none; default 10, i.e. 3 fps at "
-        "30 fps: a PNG frame is ~200 kB, all frames of 600 s would be ~3.5 GB)",
+        "30 fps: a frame is ~200 kB in the file, all frames of 600 s would be ~3.6 GB)",
     )
     p.add_argument(
         "--record-image-format",
         choices=["png", "jpeg", "raw"],
         default="png",
-        help="png: lossless (default); jpeg: ~10x smaller, lossy; raw: no encoding cost, largest",
+        help="png: foxglove.CompressedImage, lossless (default); raw: foxglove.RawImage, lossless, least "
+        "CPU, ~20%% larger; jpeg: ~10x smaller, lossy",
     )
     p.add_argument("--sensors", choices=["can", "direct"], default=None, help="override sim.sensors")
     p.add_argument(

@@ -23,11 +23,12 @@ from typing import Any
 import msgspec
 
 from tileloc.runtime.config import Config
+from tileloc.runtime.foxglove_scene import FloorSpec
 from tileloc.runtime.keys import KEYS, key
 from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
 from tileloc.runtime.node import Node, keep_freed_memory, resolve_node
-from tileloc.runtime.recording import McapWriter, key_path
+from tileloc.runtime.recording import FAST_EPOCH_NS, McapWriter, key_path
 from tileloc.sim.canbus import lockstep_clock
 from tileloc.sim.nodes import NS, SimNode, attach_lockstep
 
@@ -154,6 +155,13 @@ def run_fast(
             image_every=image_every,
             image_format=image_format,  # type: ignore[arg-type]
             metadata={"mode": "fast", "nodes": ",".join(map(str, names)), "seed": str(config.sim.seed)},
+            # Simulated time starts at 0: on a documented epoch, so viewers show a sane date.
+            time_offset_ns=FAST_EPOCH_NS,
+            floor=FloorSpec.from_config(config),
+            # Encoding and writing on a thread of their own; the lockstep only enqueues, and waits
+            # rather than drops when the writer falls behind (a fast run's recording is complete).
+            background=True,
+            block=True,
         )
         w = writer
         ls.tap(lambda path, _msg, payload, encoding, t_ns: w.write(path, payload, encoding, t_ns))
@@ -197,12 +205,14 @@ RECORDER_NICE = 15
 class ZenohRecorder:
     """Record every key of the robot from a Zenoh session into MCAP, on a writer thread.
 
-    Zenoh callbacks only enqueue (payload, receive time); the thread does the PNG encoding, so a
+    Zenoh callbacks only enqueue (payload, receive time); the thread does the encoding, so a
     slow disk never stalls Zenoh. Log time is the receive time on the wall clock.
     """
 
-    def __init__(self, bus: Any, robot_id: str, path: str | Path, **writer_kwargs: Any) -> None:
-        self.writer = McapWriter(path, metadata={"mode": "realtime"}, **writer_kwargs)
+    def __init__(
+        self, bus: Any, robot_id: str, path: str | Path, floor: FloorSpec | None = None, **writer_kwargs: Any
+    ) -> None:
+        self.writer = McapWriter(path, metadata={"mode": "realtime"}, floor=floor, **writer_kwargs)
         self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=4096)
         self.dropped = 0
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
@@ -224,7 +234,7 @@ class ZenohRecorder:
             self.dropped += 1
 
     def _run(self) -> None:
-        # The writer yields to the nodes: PNG-encoding a kept frame is ~10 ms of CPU, beside the
+        # The writer yields to the nodes: encoding a kept frame costs CPU beside the
         # localizer's work on that frame (the kept frames were the latency's slowest tenth, +0.4 and
         # +1.2 ms median in two runs; +0.5 and +0.3 with the writer niced). Timestamps are taken
         # on receipt, so a late write moves none.
@@ -285,7 +295,12 @@ def run_realtime(
             bus = ZenohBus(session)
             if record:
                 recorder = ZenohRecorder(
-                    bus, config.robot.id, record, image_every=image_every, image_format=image_format
+                    bus,
+                    config.robot.id,
+                    record,
+                    floor=FloorSpec.from_config(config),
+                    image_every=image_every,
+                    image_format=image_format,
                 )
             # The run starts when every node says it is alive (process start-up takes seconds).
             alive: set[str] = set()

@@ -69,35 +69,131 @@ def test_every_nth_image_and_skip_images(tmp_path: Path) -> None:
     assert len(only) == 5 and all(r.key == "state/estimate" for r in only)
 
 
-def test_plain_mcap_reader_sees_schemas_and_viewer_image(tmp_path: Path) -> None:
+FOXGLOVE_TOPICS = {
+    "state/estimate": "tileloc.Estimate",
+    "tileloc/saturn/sim/truth": "tileloc.Truth",
+    "/tf": "foxglove.FrameTransforms",
+    "/estimate/pose": "foxglove.PoseInFrame",
+    "/estimate/set": "foxglove.SceneUpdate",
+}
+
+
+def _schemas(path: Path) -> dict[str, tuple[str, str, bytes]]:
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    out = {}
+    for ch in summary.channels.values():
+        s = summary.schemas[ch.schema_id]
+        out[ch.topic] = (s.name, s.encoding, s.data)
+    return out
+
+
+@pytest.mark.parametrize(("fmt", "name"), [("raw", "foxglove.RawImage"), ("png", "foxglove.CompressedImage")])
+def test_plain_mcap_reader_sees_foxglove_schemas_without_base64(tmp_path: Path, fmt: str, name: str) -> None:
+    path = tmp_path / "run.mcap"
+    recs = _traffic()
+    with McapWriter(path, image_format=fmt) as w:  # type: ignore[arg-type]
+        for r in recs:
+            w.write(r.key, r.payload, r.encoding, r.log_time_ns)
+    schemas = _schemas(path)
+    assert {t: s[0] for t, s in schemas.items()} == {**FOXGLOVE_TOPICS, "camera/image": name}
+    assert schemas["camera/image"][1] == "protobuf"
+    with open(path, "rb") as f:
+        for schema, _channel, message in make_reader(f).iter_messages(topics=["camera/image"]):
+            assert schema is not None and schema.encoding == "protobuf"
+            pixels = m.decode(recs[2].payload, m.Image).pixels
+            if fmt == "raw":  # the pixels themselves, not 4/3 of them in base64
+                assert pixels.tobytes() in message.data and len(message.data) < pixels.size + 300
+            break
+
+
+def test_every_json_schema_is_one_flat_typed_object(tmp_path: Path) -> None:
+    """No $ref, no prefixItems, no typeless enum: every property, at every depth, has one type."""
+    from tileloc.runtime.foxglove_scene import flat_schema
+    from tileloc.runtime.keys import KEYS
+
+    def check(node: dict, where: str) -> None:
+        assert "$ref" not in node and "prefixItems" not in node and "$defs" not in node, where
+        for name, sub in node.get("properties", {}).items():
+            assert isinstance(sub.get("type"), str), f"{where}.{name} untyped: {sub}"
+            check(sub, f"{where}.{name}")
+        if isinstance(node.get("items"), dict):
+            assert isinstance(node["items"].get("type"), str), f"{where}[] untyped"
+            check(node["items"], f"{where}[]")
+
+    for msg_type, _ in KEYS.values():
+        if msg_type is m.Image:
+            continue
+        schema = flat_schema(msg_type)
+        assert schema["type"] == "object" and schema["title"] == f"tileloc.{msg_type.__name__}"
+        check(schema, msg_type.__name__)
     path = tmp_path / "run.mcap"
     with McapWriter(path) as w:
         for r in _traffic():
             w.write(r.key, r.payload, r.encoding, r.log_time_ns)
+    for topic, (name, encoding, data) in _schemas(path).items():
+        if encoding == "jsonschema":
+            schema = json.loads(data)
+            assert schema["type"] == "object" and "$ref" not in data.decode(), topic
+            check(schema, name)
+
+
+def test_derived_foxglove_messages_decode_to_the_estimate(tmp_path: Path) -> None:
+    """The pose, transforms and set boxes decode (protobuf, with the file's own descriptors) to
+    the estimate's numbers, on the same timeline as the log times."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    from tileloc.runtime.recording import FAST_EPOCH_NS
+
+    path = tmp_path / "run.mcap"
+    with McapWriter(path, time_offset_ns=FAST_EPOCH_NS) as w:
+        for r in _traffic():
+            w.write(r.key, r.payload, r.encoding, r.log_time_ns)
+    got: dict[str, list] = {}
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        assert summary is not None
-        schemas = {
-            summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id].name
-            for c in summary.channels
-        }
-        assert schemas == {
-            "state/estimate": "tileloc.Estimate",
-            "tileloc/saturn/sim/truth": "tileloc.Truth",
-            "camera/image": "foxglove.CompressedImage",
-        }
-        for schema, _channel, message in reader.iter_messages(topics=["camera/image"]):
-            assert schema is not None and schema.encoding == "jsonschema"
-            body = json.loads(message.data)
-            assert body["format"] == "png" and body["frame_id"] == "camera"
-            break
-        est_schema = json.loads(
-            summary.schemas[
-                next(c.schema_id for c in summary.channels.values() if c.topic == "state/estimate")
-            ].data
-        )
-        assert "hypotheses" in json.dumps(est_schema)
+        for schema, channel, message in make_reader(f).iter_messages(topics=["/estimate/pose", "/tf", "/estimate/set"]):
+            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+            pool = descriptor_pool.DescriptorPool()
+            for fd in fds.file:
+                pool.Add(fd)
+            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            got.setdefault(channel.topic, []).append((message.log_time, cls.FromString(message.data)))
+    t, pose = got["/estimate/pose"][1]
+    assert t == FAST_EPOCH_NS + 1_000_000
+    assert pose.frame_id == "world" and pose.pose.position.x == pytest.approx(0.05)
+    assert pose.timestamp.seconds * 10**9 + pose.timestamp.nanos == t
+    # heading 0.25 rad about z
+    assert pose.pose.orientation.z == pytest.approx(np.sin(0.125)) and pose.pose.orientation.w == pytest.approx(np.cos(0.125))
+    children = {tr.child_frame_id for _, msg in got["/tf"] for tr in msg.transforms}
+    assert children == {"base_link", "truth", "camera"}
+    _, update = got["/estimate/set"][0]
+    (entity,) = update.entities
+    (cube,) = entity.cubes
+    assert cube.size.x == pytest.approx(0.1) and cube.pose.position.y == pytest.approx(1.05)
+    assert len(entity.triangles) == 1 and len(entity.triangles[0].points) % 3 == 0
+    # read_mcap gives back the runtime's own times, without the epoch
+    assert [r.log_time_ns for r in read_mcap(path, keys={"state/estimate"})] == [1_000_000 * i for i in range(5)]
+
+
+def test_format1_recordings_still_read(tmp_path: Path) -> None:
+    """A file written by the format-1 writer (base64 PNG in JSON), kept as a 21 kB fixture."""
+    old = Path(__file__).parent / "data" / "format1_png.mcap"
+    back = list(read_mcap(old))
+    key = lambda r: (r.log_time_ns, r.key)  # noqa: E731
+    assert sorted(back, key=key) == sorted(_traffic(), key=key)
+
+
+def test_background_writer_blocks_and_keeps_everything(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    recs = _traffic() * 40  # more than the queue holds
+    recs = [Record(r.key, r.payload, r.encoding, i) for i, r in enumerate(recs)]
+    w = McapWriter(path, background=True, block=True, queue_size=4)
+    for r in recs:
+        w.write(r.key, r.payload, r.encoding, r.log_time_ns)
+    w.close()
+    assert w.dropped == 0 and w.failed == 0
+    assert len(list(read_mcap(path))) == len(recs)
 
 
 def test_key_path() -> None:
