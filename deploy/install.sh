@@ -87,17 +87,23 @@ elif [[ ! -f "$etc/config.yaml" ]]; then
         --set localizer.state_file=/var/lib/tileloc/localizer.state > "$etc/config.yaml"
     chmod 0640 "$etc/config.yaml"
 fi
-install -m 0640 "$here/zenoh/robot.json5" "$here/zenoh/laptop.json5" "$etc/zenoh/"
+install -m 0640 "$here/zenoh/robot.json5" "$etc/zenoh/"
 [[ -f "$etc/zenoh/node.json5" ]] || install -m 0640 "$here/zenoh/node.json5" "$etc/zenoh/node.json5"
 if [[ "$profile" == robot ]]; then
     # Passwords for the router's dictionary, made once; node.json5 gets the nodes' own.
     if [[ ! -f "$etc/zenoh/users.txt" ]]; then
-        node_pw="$(openssl rand -hex 24)"
-        printf 'tileloc-node:%s\noperator:%s\nviewer:%s\n' "$node_pw" "$(openssl rand -hex 24)" \
-            "$(openssl rand -hex 24)" > "$etc/zenoh/users.txt"
+        printf 'tileloc-node:%s\noperator:%s\nviewer:%s\nros2-bridge:%s\n' "$(openssl rand -hex 24)" \
+            "$(openssl rand -hex 24)" "$(openssl rand -hex 24)" "$(openssl rand -hex 24)" > "$etc/zenoh/users.txt"
         chmod 0640 "$etc/zenoh/users.txt"
-        sed -i "s/@NODE_PASSWORD@/$node_pw/" "$etc/zenoh/node.json5"
     fi
+    # Every placeholder filled from the dictionary (also on a re-install, which copies laptop.json5
+    # afresh): the nodes' password into node.json5, the operator's into the laptop profile an
+    # operator copies off the robot (0640, tileloc group only, like the dictionary).
+    install -m 0640 "$here/zenoh/laptop.json5" "$etc/zenoh/"
+    node_pw="$(sed -n 's/^tileloc-node://p' "$etc/zenoh/users.txt")"
+    op_pw="$(sed -n 's/^operator://p' "$etc/zenoh/users.txt")"
+    sed -i "s/@NODE_PASSWORD@/$node_pw/" "$etc/zenoh/node.json5"
+    sed -i "s/@OPERATOR_PASSWORD@/$op_pw/" "$etc/zenoh/laptop.json5"
     [[ -f "$etc/tls/robot.pem" ]] || echo "install.sh: put ca.pem, robot.pem, robot.key in $etc/tls (deploy/make-certs.sh)" >&2
     cat > "$etc/profile.env" <<ENV
 # Written by install.sh --profile robot: TLS + auth + ACL on the router, credentials for the nodes.

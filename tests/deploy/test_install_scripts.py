@@ -50,8 +50,10 @@ def test_install_stages_units_config_and_can_network(tmp_path: Path) -> None:
     etc = root / "etc/tileloc"
     assert (etc / "config.yaml").read_text() == cfg.read_text()
     users = dict(line.split(":", 1) for line in (etc / "zenoh/users.txt").read_text().split())
-    assert set(users) == {"tileloc-node", "operator", "viewer"} and len(set(users.values())) == 3
+    assert set(users) == {"tileloc-node", "operator", "viewer", "ros2-bridge"} and len(set(users.values())) == 4
     assert users["tileloc-node"] in (etc / "zenoh/node.json5").read_text()
+    laptop = (etc / "zenoh/laptop.json5").read_text()  # the placeholder filled, never shipped as is
+    assert "@OPERATOR_PASSWORD@" not in laptop and users["operator"] in laptop
     assert "zenoh.config_file=/etc/tileloc/zenoh/robot.json5" in (etc / "profile.env").read_text()
     assert oct((etc / "zenoh/users.txt").stat().st_mode & 0o777) == "0o640"
 

@@ -27,7 +27,12 @@ pytestmark = pytest.mark.skipif(
     shutil.which("openssl") is None, reason="openssl missing (.ci/deploy-deps.sh)"
 )
 ROBOT = "acl" + str(int(time.time() * 1000) % 100000)
-USERS = {"tileloc-node": "node-secret", "operator": "op-secret", "viewer": "view-secret"}
+USERS = {
+    "tileloc-node": "node-secret",
+    "operator": "op-secret",
+    "viewer": "view-secret",
+    "ros2-bridge": "bridge-secret",
+}
 
 
 def _free_port() -> int:
@@ -61,6 +66,11 @@ def profile(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     )
     out["viewer"] = etc / "zenoh/viewer.json5"
     out["viewer"].write_text(viewer)
+    # zenoh-bridge-ros2dds on the robot: loopback, its own user, no certificate.
+    out["bridge"] = etc / "zenoh/bridge.json5"
+    out["bridge"].write_text(
+        out["node"].read_text().replace("tileloc-node", "ros2-bridge").replace(USERS["tileloc-node"], USERS["ros2-bridge"])
+    )
     out["wrong"] = etc / "zenoh/wrong.json5"
     out["wrong"].write_text(out["node"].read_text().replace(USERS["tileloc-node"], "guess"))
     nocert = "\n".join(line for line in out["laptop"].read_text().splitlines() if "connect_" not in line)
@@ -103,6 +113,8 @@ def test_only_authorised_sessions_reach_the_driver(profile: dict[str, Path]) -> 
         router.declare_subscriber(f"tileloc/{ROBOT}/**", router_side)
         driver = client("node", tcp)
         driver.declare_subscriber(f"tileloc/{ROBOT}/cmd/**", driver_in)
+        ros2_in = Inbox()  # the ros2 node's cmd_vel subscription
+        driver.declare_subscriber(f"{ROBOT}/cmd_vel", ros2_in)
 
         # Refused outright: no credentials, a wrong password, TLS without a client certificate.
         with pytest.raises(ConnectionError):
@@ -125,16 +137,64 @@ def test_only_authorised_sessions_reach_the_driver(profile: dict[str, Path]) -> 
         viewer.put(f"tileloc/{ROBOT}/cmd/wheels", b"viewer-cmd")
         viewer.put(f"tileloc/{ROBOT}/cmd/estop", b"viewer-estop")
         viewer.put(f"tileloc/{ROBOT}/state/estimate", b"viewer-state")
+        viewer.put(f"{ROBOT}/cmd_vel", b"viewer-twist")
+        # The ROS 2 bridge may put a Twist on cmd_vel, and nothing on tileloc's own cmd keys.
+        bridge = client("bridge", tcp)
+        bridge.put(f"tileloc/{ROBOT}/cmd/wheels", b"bridge-cmd")
+        bridge.put(f"{ROBOT}/cmd_vel", b"bridge-twist")
+        assert ros2_in.wait_for(b"bridge-twist"), "the bridge's Twist never reached the ros2 node"
 
         operator = client("laptop", tls)
         operator.put(f"tileloc/{ROBOT}/state/estimate", b"operator-state")
         operator.put(f"tileloc/{ROBOT}/cmd/wheels", b"operator-cmd")
+        operator.put(f"{ROBOT}/cmd_vel", b"operator-twist")
         assert driver_in.wait_for(b"operator-cmd"), "an authorised operator's command never arrived"
+        assert ros2_in.wait_for(b"operator-twist")
         assert router_side.wait_for(b"operator-cmd")
         time.sleep(0.5)  # anything the viewer's puts could have done, they would have done by now
         assert driver_in.payloads() == {b"operator-cmd"}
+        assert ros2_in.payloads() == {b"bridge-twist", b"operator-twist"}
         # The router saw the node's state and the operator's command, and nothing else.
         assert router_side.payloads() == {b"estimate", b"operator-cmd"}
     finally:
         for s in reversed(sessions):
             s.close()
+
+
+def _endpoint_host(endpoint: str) -> tuple[str, str]:
+    proto, _, rest = endpoint.partition("/")
+    host = rest.rsplit(":", 1)[0].strip("[]")
+    return proto, host
+
+
+def test_profile_alone_is_safe_as_zenoh_reads_it() -> None:
+    """What `zenohd -c deploy/zenoh/robot.json5` does, read by zenoh's own parser: plaintext only
+    on loopback, the LAN only over mutual TLS, no multicast scouting, no gossip, ACL deny by
+    default with TLS identities matched on certificate common names."""
+    import json
+
+    text = (DEPLOY / "zenoh/robot.json5").read_text()
+    assert "@OPERATOR_PASSWORD@" not in text and "@NODE_PASSWORD@" not in text
+    for config in (zenoh.Config.from_file(str(DEPLOY / "zenoh/robot.json5")), zenoh.Config.from_json5(text)):
+        assert json.loads(config.get_json("mode")) == "router"
+        endpoints = json.loads(config.get_json("listen/endpoints"))
+        assert endpoints, "no listen endpoints: zenohd would fall back to its default, tcp on all interfaces"
+        for ep in endpoints:
+            proto, host = _endpoint_host(ep)
+            if proto in ("tcp", "udp", "ws"):
+                assert host in ("127.0.0.1", "::1", "localhost"), f"plaintext {ep} off loopback"
+            else:
+                assert proto in ("tls", "quic"), ep
+        assert any(_endpoint_host(ep)[0] == "tls" for ep in endpoints)
+        assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+        assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(config.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(config.get_json("access_control/enabled")) is True
+        assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+        subjects = {s["id"]: s for s in json.loads(config.get_json("access_control/subjects"))}
+        assert subjects["operators"]["cert_common_names"] == ["laptop"]
+        rules = {r["id"]: r for r in json.loads(config.get_json("access_control/rules"))}
+        policies = json.loads(config.get_json("access_control/policies"))
+        may_cmd = {s for p in policies if {"publish-cmd", "publish-cmd-vel"} & set(p["rules"]) for s in p["subjects"]}
+        assert may_cmd == {"nodes", "operators", "ros2-bridge"}
+        assert "*/cmd_vel" in rules["publish-cmd"]["key_exprs"]
