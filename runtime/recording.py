@@ -477,3 +477,99 @@ def read_mcap(path: str | Path, keys: set[str] | None = None, *, images: bool = 
             else:
                 payload = bytes(message.data)
             yield Record(channel.topic, payload, enc, int(message.log_time) - offset_ns)
+
+
+# -- a writer in its own process ---------------------------------------------------------------
+def _writer_process(conn: Any, path: str, kwargs: dict[str, Any]) -> None:
+    """The child's loop: batches of (key, payload, encoding, t_ns) in, a McapWriter out."""
+    writer = McapWriter(path, **kwargs)
+    failed = 0
+    try:
+        while (batch := conn.recv()) is not None:
+            for key, payload, encoding, t_ns in batch:
+                try:
+                    writer._write(key, payload, encoding, t_ns, counted=True)
+                except Exception as exc:  # a malformed message must not end the recording
+                    failed += 1
+                    log.warning("recorder: %s: %s", key, exc)
+    finally:
+        writer.close()
+        conn.send({"written": writer.written, "failed": failed})
+        conn.close()
+
+
+class ProcessWriter:
+    """`McapWriter`'s interface, the writing in a child process (spawned: safe beside the
+    parent's threads), so none of the conversion, encoding and compression competes with the
+    caller for the GIL. `write` only appends to a batch; full batches go down a pipe, whose
+    sends block when the child is behind (back-pressure: nothing is dropped; a fast run simply
+    waits). Skipped images (`image_every`) are skipped here, before they cross.
+    """
+
+    BATCH_MESSAGES = 512
+    BATCH_BYTES = 1 << 20
+
+    def __init__(self, path: str | Path, *, image_every: int = 1, **kwargs: Any) -> None:
+        import multiprocessing as mp
+
+        if image_every < 0:
+            raise ValueError(f"image_every must be >= 0, got {image_every}")
+        self.path = Path(path)
+        self.image_every = image_every
+        kwargs = {**kwargs, "image_every": 1, "background": False}
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_writer_process, args=(child, str(path), kwargs), name="mcap-writer", daemon=True)
+        self._proc.start()
+        child.close()
+        self._batch: list[tuple[str, bytes, str, int]] = []
+        self._batch_bytes = 0
+        self._image_seen: dict[str, int] = {}
+        self.skipped_images = 0
+        self.dropped = 0
+        self.written = 0
+        self.failed = 0
+        self._closed = False
+
+    def write(self, key: str, payload: bytes | bytearray | memoryview, encoding: str, log_time_ns: int) -> bool:
+        if self._closed:
+            raise ValueError(f"ProcessWriter({self.path}) is closed")
+        if encoding == m.IMAGE:
+            n = self._image_seen.get(key, 0)
+            self._image_seen[key] = n + 1
+            if self.image_every == 0 or n % self.image_every:
+                self.skipped_images += 1
+                return False
+        data = payload if isinstance(payload, bytes) else bytes(payload)
+        self._batch.append((key, data, encoding, int(log_time_ns)))
+        self._batch_bytes += len(data)
+        if len(self._batch) >= self.BATCH_MESSAGES or self._batch_bytes >= self.BATCH_BYTES:
+            self._flush()
+        return True
+
+    def _flush(self) -> None:
+        if self._batch:
+            self._conn.send(self._batch)
+            self._batch = []
+            self._batch_bytes = 0
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._flush()
+            self._conn.send(None)
+            result = self._conn.recv()
+            self.written, self.failed = int(result["written"]), int(result["failed"])
+        except (EOFError, OSError) as exc:
+            raise RuntimeError(f"the MCAP writer process for {self.path} died: {exc}") from None
+        finally:
+            self._proc.join(timeout=60)
+            self._conn.close()
+
+    def __enter__(self) -> ProcessWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

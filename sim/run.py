@@ -28,7 +28,7 @@ from tileloc.runtime.keys import KEYS, key
 from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
 from tileloc.runtime.node import Node, keep_freed_memory, resolve_node
-from tileloc.runtime.recording import FAST_EPOCH_NS, McapWriter, key_path
+from tileloc.runtime.recording import FAST_EPOCH_NS, McapWriter, ProcessWriter, key_path
 from tileloc.sim.canbus import lockstep_clock
 from tileloc.sim.nodes import NS, SimNode, attach_lockstep
 
@@ -150,19 +150,17 @@ def run_fast(
     ls, hosts = build_lockstep(config, names)
     writer = None
     if record:
-        writer = McapWriter(
+        writer = ProcessWriter(
             record,
             image_every=image_every,
-            image_format=image_format,  # type: ignore[arg-type]
+            image_format=image_format,
             metadata={"mode": "fast", "nodes": ",".join(map(str, names)), "seed": str(config.sim.seed)},
             # Simulated time starts at 0: on a documented epoch, so viewers show a sane date.
             time_offset_ns=FAST_EPOCH_NS,
             floor=FloorSpec.from_config(config),
-            # Encoding and writing on a thread of their own; the lockstep only enqueues, and waits
-            # rather than drops when the writer falls behind (a fast run's recording is complete).
-            background=True,
-            block=True,
         )
+        # The writing (conversion, PNG, compression) runs in a process of its own: the lockstep
+        # only hands over batches, and waits rather than drops when the writer falls behind.
         w = writer
         ls.tap(lambda path, _msg, payload, encoding, t_ns: w.write(path, payload, encoding, t_ns))
     if tap is not None:
