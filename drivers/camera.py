@@ -32,8 +32,8 @@ import numpy as np
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Image, ImageHeader
 from tileloc.runtime.node import Context, Node
+from tileloc.units import NS
 
-NS = 1_000_000_000
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
 FAILURES_BEFORE_REOPEN = 3

@@ -60,8 +60,8 @@ from tileloc.drivers.can_profile import (
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Compass, Estop, Odometry, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
+from tileloc.units import NS, wrap_pi
 
-NS = 1_000_000_000
 # deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
 # (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
 DEADMAN_MARGIN_S = 0.08
@@ -78,10 +78,6 @@ CAN_ERR_BUSOFF = 0x40  # Linux can/error.h error class bits (in an error frame's
 FORBIDDEN_INTERFACES = {"udp_multicast"}  # its traffic leaves the host: never on a robot
 RX_STAMP_MAX_AGE_S = 1.0  # a receive time older than this at the drain is not believed
 RX_STAMP_AHEAD_S = 0.002  # nor one ahead of the node's clock by more than this
-
-
-def wrap_angle(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 @dataclass
@@ -585,7 +581,7 @@ class CanNode(Node):
             self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
             return
         s = self.profile.sbg
-        heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
+        heading = wrap_pi(s.heading_sign * values["YAW"] + s.heading_offset_rad)
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)

@@ -22,8 +22,7 @@ from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Estimate, Estop, Setpoint, WheelCommand
 from tileloc.runtime.models import controller_params, lissajous_path
 from tileloc.runtime.node import Context, Input, Node
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 def estimate_width_m(est: Estimate) -> float:

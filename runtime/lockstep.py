@@ -16,8 +16,7 @@ from typing import Any
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import encode
 from tileloc.runtime.node import Node, NodeHost
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 # (path, msg, payload, encoding, t_ns): sees every message published, health included.
 Tap = Callable[[str, Any, bytes, str, int], None]

@@ -71,8 +71,8 @@ from tileloc.drivers.can_profile import (
     node_ids,
 )
 from tileloc.runtime.config import Config
+from tileloc.units import NS
 
-NS = 1_000_000_000
 CAN_ERR_BUSERROR = 0x80
 CAN_ERR_BUSOFF = 0x40
 

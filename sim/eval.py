@@ -35,8 +35,8 @@ from tileloc.control import tracking_stats
 from tileloc.runtime.keys import message_type
 from tileloc.runtime.messages import Compass, Estimate, Odometry, Setpoint, Truth, decode
 from tileloc.runtime.recording import key_path, read_mcap
+from tileloc.units import TWO_PI, wrap_pi
 
-TWO_PI = 2.0 * math.pi
 TRACKING_SETTLE_S = 30.0
 
 METRIC_KEYS = (
@@ -147,10 +147,6 @@ def encloses(est: Estimate, x_m: float, y_m: float, h_rad: float) -> bool:
         if xl <= x_m <= xh and yl <= y_m <= yh and heading_in(h_rad, hl, hh):
             return True
     return False
-
-
-def wrap_pi(a: np.ndarray) -> np.ndarray:
-    return (a + math.pi) % TWO_PI - math.pi
 
 
 def dead_reckoning(

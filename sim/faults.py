@@ -69,8 +69,8 @@ from tileloc.runtime.messages import (
     encode,
 )
 from tileloc.sim import eval as ev
+from tileloc.units import NS
 
-NS = 1_000_000_000
 SETTLE_S = 1.0  # the first second of a run (prior → first contractions) is not a pre-fault reference
 RECOVERY_LIMIT_S = 1.0
 STAY_NS = NS  # recovered = tracking (and narrow) from then on for at least this long  # issue 9: re-lock within 1 s of good frames returning

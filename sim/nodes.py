@@ -31,7 +31,8 @@ from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Image, ImageHeader, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
 from tileloc.sim.camera import SimCamera
-from tileloc.sim.world import NS, World
+from tileloc.sim.world import World
+from tileloc.units import NS
 
 # Real time: the last part of a wait for an event is a blocking sleep, to the event's instant.
 _PRECISE_SLEEP_S = 0.002

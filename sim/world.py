@@ -24,13 +24,7 @@ import numpy as np
 
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Compass, Odometry, Truth
-
-NS = 1_000_000_000
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """Angle in [−π, π)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+from tileloc.units import NS, wrap_pi
 
 
 def streams(seed: int, names: tuple[str, ...]) -> dict[str, np.random.Generator]:

@@ -24,12 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
-TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """Angle in [−π, π): the heading error is always the short way round."""
-    return (angle_rad + math.pi) % TWO_PI - math.pi
+from tileloc.units import TWO_PI, wrap_pi
 
 
 @dataclass(frozen=True)
@@ -130,7 +125,7 @@ def predict(pose: Pose, speed_m_s: float, turn_rate_rad_s: float, dt_s: float) -
     else:
         r = speed_m_s / turn_rate_rad_s
         dx, dy = r * (math.sin(th + dth) - math.sin(th)), -r * (math.cos(th + dth) - math.cos(th))
-    return Pose(pose.x_m + dx, pose.y_m + dy, wrap_angle(th + dth))
+    return Pose(pose.x_m + dx, pose.y_m + dy, wrap_pi(th + dth))
 
 
 @dataclass(frozen=True)
@@ -172,7 +167,7 @@ class Controller:
 
     def heading_error(self, desired_rad: float, heading_rad: float) -> float:
         """Wrap-safe error, with hysteresis at ±π so the turn direction does not flip-flop."""
-        err = wrap_angle(desired_rad - heading_rad)
+        err = wrap_pi(desired_rad - heading_rad)
         prev = self._prev_error_rad
         limit = math.pi - self.params.hysteresis_rad
         if prev is not None and abs(prev) > limit and abs(err) > limit and (err > 0) != (prev > 0):
@@ -199,7 +194,7 @@ class Controller:
         if self._prev_error_rad is None:
             self._derr_rad_s = 0.0
         elif dt_s > 0.0:
-            raw = wrap_angle(err - self._prev_error_rad) / dt_s
+            raw = wrap_pi(err - self._prev_error_rad) / dt_s
             self._derr_rad_s += dt_s / (p.d_filter_s + dt_s) * (raw - self._derr_rad_s)
         derr = self._derr_rad_s
         self._prev_error_rad = err

@@ -9,15 +9,11 @@ from __future__ import annotations
 
 import math
 
-HALF_PI = math.pi / 2.0
+from tileloc.units import HALF_PI, wrap_pi
+
 QUARTER_PI = math.pi / 4.0
 
 Vec3 = tuple[float, float, float]
-
-
-def wrap_pi(angle_rad: float) -> float:
-    """Angle in [−π, π)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def wrap_half(v: float) -> float:

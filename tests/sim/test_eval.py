@@ -12,8 +12,8 @@ import pytest
 from tileloc.runtime.messages import Compass, Estimate, Hypothesis, Odometry, Setpoint, Truth, encode
 from tileloc.runtime.recording import McapWriter
 from tileloc.sim.eval import METRIC_KEYS, Log, encloses, heading_in, load_log, metrics
+from tileloc.units import NS
 
-NS = 1_000_000_000
 V = 0.1  # m/s along x, heading π (so heading wraps through ±π)
 H = math.pi - 0.001
 

@@ -6,8 +6,7 @@ import pytest
 
 from tileloc.runtime.messages import Setpoint, Truth
 from tileloc.sim import eval as ev
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 def test_tracking_figures_skip_the_drive_onto_the_path() -> None:

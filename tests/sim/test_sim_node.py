@@ -7,8 +7,7 @@ from typing import Any
 from tileloc.sim.nodes import CAMERA
 from tileloc.sim.run import build_lockstep, private_virtual_bus
 from tileloc.sim.scenario import sim_config
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 def _collect(names: list[str], sets: list[str], seconds: float = 1.0) -> dict[str, list[tuple[int, Any]]]:

@@ -16,8 +16,8 @@ from tileloc.control import (
     predict,
     tracking_stats,
     wheel_speeds,
-    wrap_angle,
 )
+from tileloc.units import wrap_pi
 
 DT_S = 0.05
 
@@ -52,7 +52,7 @@ def test_derivatives_match_finite_differences(t_s: float) -> None:
     assert p.vy_m_s == pytest.approx((b.y_m - a.y_m) / (2 * h), rel=1e-5, abs=1e-8)
     assert p.speed_m_s == pytest.approx(math.hypot(p.vx_m_s, p.vy_m_s))
     assert p.heading_rad == pytest.approx(math.atan2(p.vy_m_s, p.vx_m_s))
-    turn_fd = wrap_angle(b.heading_rad - a.heading_rad) / (2 * h)
+    turn_fd = wrap_pi(b.heading_rad - a.heading_rad) / (2 * h)
     assert p.turn_rate_rad_s == pytest.approx(turn_fd, rel=1e-4, abs=1e-6)
 
 
@@ -62,10 +62,10 @@ def test_degenerate_path_has_no_velocity() -> None:
 
 
 def test_wrap_angle() -> None:
-    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert wrap_angle(-3 * math.pi / 2) == pytest.approx(math.pi / 2)
-    assert -math.pi <= wrap_angle(math.pi) < math.pi
-    assert wrap_angle(0.3 + 8 * math.pi) == pytest.approx(0.3)
+    assert wrap_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_pi(-3 * math.pi / 2) == pytest.approx(math.pi / 2)
+    assert -math.pi <= wrap_pi(math.pi) < math.pi
+    assert wrap_pi(0.3 + 8 * math.pi) == pytest.approx(0.3)
 
 
 # -- heading: step errors at ±π -----------------------------------------------------------------
@@ -96,7 +96,7 @@ def simulate_turn(heading0_rad: float, ticks: int, params: ControlParams, noise_
     asked = []
     for i in range(ticks):
         wobble = noise_rad * (1 if i % 2 else -1)
-        out = ctl.step(still(1.0, 0.0), Pose(0.0, 0.0, wrap_angle(heading + wobble)), DT_S)
+        out = ctl.step(still(1.0, 0.0), Pose(0.0, 0.0, wrap_pi(heading + wobble)), DT_S)
         w = turn_rate(out.left_m_s, out.right_m_s, params)
         turns.append(w)
         asked.append(out.turn_rate_rad_s)
@@ -111,7 +111,7 @@ def test_step_of_pi_converges_without_spinning_round(heading0: float) -> None:
     headings, turns, _ = simulate_turn(heading0, 200, params)
     final = headings[-1]
     # Ends facing the target (a multiple of 2π from 0), having turned about π, never 3π.
-    assert abs(wrap_angle(final)) < 0.01
+    assert abs(wrap_pi(final)) < 0.01
     assert abs(final - heading0) == pytest.approx(math.pi, abs=0.05)
     total_rotation = sum(abs(w) * DT_S for w in turns)
     assert total_rotation < math.pi + 0.3
@@ -124,7 +124,7 @@ def test_heading_noise_at_the_seam_does_not_make_it_dither() -> None:
     assert len({math.copysign(1.0, w) for w in asked[:20]}) == 1
     moving = [w for w in turns[:40] if abs(w) > 0.05]
     assert moving and all(math.copysign(1.0, w) == math.copysign(1.0, moving[0]) for w in moving)
-    assert abs(wrap_angle(headings[-1])) < 0.02
+    assert abs(wrap_pi(headings[-1])) < 0.02
 
 
 def test_without_hysteresis_the_seam_noise_would_dither() -> None:

@@ -1,8 +1,7 @@
 """Localizer.shift_time: a stepped input clock moves the state's time, not the set."""
 
 from tileloc.localizer import InputStatus, Localizer, LocalizerParams
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 def _moving() -> Localizer:
