@@ -22,7 +22,7 @@ from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Estimate, Estop, Setpoint, WheelCommand
 from tileloc.runtime.models import controller_params, lissajous_path
 from tileloc.runtime.node import Context, Input, Node
-from tileloc.units import NS
+from tileloc.units import NS, s_to_ns
 
 
 def estimate_width_m(est: Estimate) -> float:
@@ -46,7 +46,7 @@ class ControllerNode(Node):
         self.tick_hz = self.cfg.rate_hz
         self.path = lissajous_path(config)
         self.control = Controller(controller_params(config))
-        self.stale_ns = int(round(self.cfg.stale_estimate_s * NS))
+        self.stale_ns = s_to_ns(self.cfg.stale_estimate_s)
         self.estimate: Estimate | None = None
         self.estimate_rx_ns = 0
         self.estopped = False

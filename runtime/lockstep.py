@@ -16,7 +16,7 @@ from typing import Any
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import encode
 from tileloc.runtime.node import Node, NodeHost
-from tileloc.units import NS
+from tileloc.units import NS, period_ns, s_to_ns
 
 # (path, msg, payload, encoding, t_ns): sees every message published, health included.
 Tap = Callable[[str, Any, bytes, str, int], None]
@@ -47,7 +47,7 @@ class Lockstep:
         host.start()
         tick_hz = host.node.tick_hz  # an instance may set its rate from config
         if tick_hz:
-            self.every(int(round(NS / tick_hz)), host.tick)
+            self.every(period_ns(tick_hz), host.tick)
         self.every(self._health_period_ns, host.publish_health)
         return host
 
@@ -112,7 +112,7 @@ class Lockstep:
         self.now_ns = max(self.now_ns, t_ns)
 
     def run_for(self, duration_s: float) -> None:
-        self.run_until(self.now_ns + int(round(duration_s * NS)))
+        self.run_until(self.now_ns + s_to_ns(duration_s))
 
     def stop(self) -> None:
         for host in self.hosts:

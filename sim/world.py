@@ -24,7 +24,7 @@ import numpy as np
 
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Compass, Odometry, Truth
-from tileloc.units import NS, wrap_pi
+from tileloc.units import NS, period_ns, wrap_pi
 
 
 def streams(seed: int, names: tuple[str, ...]) -> dict[str, np.random.Generator]:
@@ -129,7 +129,7 @@ class CompassModel:
         self.noise_std_rad = c.noise_std_rad
         self.bias_rad = c.bias_rad
         self.bound_rad = c.bound_rad
-        self.period_ns = int(round(NS / c.rate_hz))
+        self.period_ns = period_ns(c.rate_hz)
 
     def measure(self, heading_rad: float, rate_rad_s: float) -> tuple[float, float]:
         """(measured heading wrapped to [−π, π), measured rate)."""
@@ -151,7 +151,7 @@ class OdometryModel:
         self.noise_std_m_s = o.noise_std_m_s
         self.quantum_m_s = o.quantum_m_s
         self.track_eff_m = config.robot.track_width_eff_m
-        self.period_ns = int(round(NS / o.rate_hz))
+        self.period_ns = period_ns(o.rate_hz)
 
     def _q(self, v: float) -> float:
         q = self.quantum_m_s
@@ -189,7 +189,7 @@ class World:
         self.compass = CompassModel(config, self.rngs["compass"])
         self.odometry = OdometryModel(config, self.rngs["odometry"])
         self.t_ns = start_ns
-        self.max_step_ns = int(round(NS / config.sim.physics_hz))
+        self.max_step_ns = period_ns(config.sim.physics_hz)
 
     def command(self, left_m_s: float, right_m_s: float) -> None:
         self.robot.command(left_m_s, right_m_s)
