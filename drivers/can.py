@@ -60,7 +60,7 @@ from tileloc.drivers.can_profile import (
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Compass, Estop, Odometry, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
-from tileloc.units import NS, wrap_pi
+from tileloc.units import NS, wrap_pi_trig
 
 # deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
 # (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
@@ -581,7 +581,7 @@ class CanNode(Node):
             self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
             return
         s = self.profile.sbg
-        heading = wrap_pi(s.heading_sign * values["YAW"] + s.heading_offset_rad)
+        heading = wrap_pi_trig(s.heading_sign * values["YAW"] + s.heading_offset_rad)
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)

@@ -25,6 +25,13 @@ def wrap_pi(angle_rad: A) -> A:
     return (angle_rad + math.pi) % TWO_PI - math.pi
 
 
+def wrap_pi_trig(angle_rad: float) -> float:
+    """Angle in [−π, π] as atan2(sin, cos): the CAN driver's compass heading, kept in this form so
+    that runs and recordings reproduce bit for bit (it differs from `wrap_pi` in the last bits, and
+    at π, which it keeps)."""
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))
+
+
 def s_to_ns(seconds: float) -> int:
     """Seconds to the nearest integer nanosecond."""
     return int(round(seconds * NS))
@@ -40,4 +47,4 @@ def period_ns(rate_hz: float) -> int:
     return int(round(NS / rate_hz))
 
 
-__all__ = ["HALF_PI", "NS", "TWO_PI", "ns_to_s", "period_ns", "s_to_ns", "wrap_pi"]
+__all__ = ["HALF_PI", "NS", "TWO_PI", "ns_to_s", "period_ns", "s_to_ns", "wrap_pi", "wrap_pi_trig"]
