@@ -9,7 +9,8 @@
 #   the Zenoh robot profile at /etc/tileloc/zenoh/ (used only when the config names it),
 # - brings up the CAN interface named by can.channel at can.bitrate through systemd-networkd,
 # - installs the units (tileloc.target, tileloc-router.service, tileloc@.service + drop-ins) and
-#   enables the target (--start also starts it),
+#   enables the target (--start also starts it); the target starts one tileloc@NODE unit per node of
+#   the dataflow's `robot` deployment (`tileloc graph --nodes robot`),
 # - --profile robot: the Zenoh router also listens with TLS on the LAN (port 7448), with user/password
 #   auth and the ACL of deploy/zenoh/robot.json5; passwords are generated into /etc/tileloc/zenoh/.
 # --root DIR stages every file under DIR and touches neither users nor systemd (packaging, tests);
@@ -30,7 +31,7 @@ while (($#)); do
         --start) start=1; shift ;;
         --no-venv) venv=0; shift ;;
         --profile) profile="$2"; shift 2 ;;
-        -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
         *) echo "install.sh: unknown argument $1" >&2; exit 2 ;;
     esac
 done
@@ -134,8 +135,23 @@ install -d -m 0755 "$network" "$units" "$units/tileloc@can.service.d" "$units/ti
     "$units/tileloc@localizer.service.d"
 sed -e "s/can0/$channel/g" -e "s/^BitRate=.*/BitRate=$bitrate/" \
     "$here/network/80-tileloc-can0.network" > "$network/80-tileloc-$channel.network"
-install -m 0644 "$here/systemd/tileloc.target" "$here/systemd/tileloc-router.service" \
-    "$here/systemd/tileloc@.service" "$units/"
+# The node units tileloc.target starts: the dataflow's `robot` deployment (runtime/dataflow.yaml).
+robot_nodes="$("$tileloc" graph --config "$etc/config.yaml" --nodes robot)"
+if [[ -z "$robot_nodes" ]]; then
+    echo "install.sh: the dataflow names no robot nodes (tileloc graph --nodes robot)" >&2
+    exit 1
+fi
+wants="tileloc-router.service"
+for node in $robot_nodes; do
+    if [[ ! "$node" =~ ^[A-Za-z0-9_-]+$ ]]; then
+        echo "install.sh: node name $node is not a unit instance name" >&2
+        exit 1
+    fi
+    wants="$wants tileloc@$node.service"
+done
+sed -e "s/^Wants=.*/Wants=$wants/" "$here/systemd/tileloc.target" > "$units/tileloc.target"
+chmod 0644 "$units/tileloc.target"
+install -m 0644 "$here/systemd/tileloc-router.service" "$here/systemd/tileloc@.service" "$units/"
 sed -e "s/can0/$channel/g" "$here/systemd/tileloc@can.service.d/10-can.conf" \
     > "$units/tileloc@can.service.d/10-can.conf"
 install -m 0644 "$here/systemd/tileloc@camera.service.d/10-camera.conf" "$units/tileloc@camera.service.d/"

@@ -1,4 +1,4 @@
-"""The runtime's own subcommands: run, up, router, echo, keys, config."""
+"""The runtime's own subcommands: run, up, router, echo, keys, config, graph."""
 
 from __future__ import annotations
 
@@ -58,7 +58,11 @@ def _up_args(p: argparse.ArgumentParser) -> None:
     from importlib.metadata import entry_points
 
     names = ", ".join(sorted(ep.name for ep in entry_points(group="tileloc.nodes"))) or "none"
-    p.add_argument("nodes", nargs="*", help=f"nodes to start (default: config `nodes`); registered: {names}")
+    p.add_argument(
+        "nodes",
+        nargs="*",
+        help=f"nodes to start (default: config `nodes`, the dataflow's `up` set: `tileloc graph`); registered: {names}",
+    )
     p.add_argument(
         "--no-router", action="store_true", help="connect to an existing router instead of hosting one"
     )
@@ -190,3 +194,85 @@ def _config(args: argparse.Namespace) -> int:
 
 
 CONFIG = Command(help="print the effective configuration (defaults, file, --set) as YAML", run=_config)
+
+
+def _graph(args: argparse.Namespace) -> int:
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from tileloc.runtime.dataflow import DataflowError, config_lookup, load_dataflow, to_dot, to_text
+
+    config = config_from_args(args)
+    lookup = config_lookup(config)
+    try:
+        df = load_dataflow(args.file)
+        if args.nodes:
+            print("\n".join(df.deployment(args.nodes).nodes(lookup)))
+            return 0
+    except (DataflowError, OSError) as exc:
+        print(f"tileloc graph: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        doc = {
+            "hosts": df.hosts,
+            "nodes": {
+                n.name: {
+                    "inputs": list(n.inputs),
+                    "outputs": dict(n.outputs),
+                    "tick": n.tick,
+                    "hosts": df.hosts_of(n.name),
+                }
+                for n in df.nodes.values()
+            },
+            "deployments": {
+                d.name: {"host": d.host, "nodes": d.nodes(lookup), "tools": list(d.tools)}
+                for d in df.deployments.values()
+            },
+        }
+        print(json.dumps(doc, indent=2))
+        return 0
+    if not args.dot:
+        print(to_text(df, lookup), end="")
+        return 0
+    dot = to_dot(df, lookup)
+    out = Path(args.output) if args.output else None
+    if out is None or out.suffix == ".dot":
+        if out is None:
+            print(dot, end="")
+        else:
+            out.write_text(dot)
+        return 0
+    exe = shutil.which("dot")
+    if exe is None:
+        print("tileloc graph: rendering needs Graphviz's `dot` (apt-get install graphviz)", file=sys.stderr)
+        return 1
+    fmt = out.suffix.lstrip(".") or "svg"
+    subprocess.run([exe, f"-T{fmt}", "-o", str(out)], input=dot, text=True, check=True, timeout=60)
+    return 0
+
+
+def _graph_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dot", action="store_true", help="Graphviz dot instead of text")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="FILE",
+        help="with --dot: write FILE (.dot as is; .svg/.png rendered by dot)",
+    )
+    p.add_argument(
+        "--json", action="store_true", help="the graph as JSON, deployments resolved against the config"
+    )
+    p.add_argument(
+        "--nodes",
+        metavar="DEPLOYMENT",
+        help="just the node names DEPLOYMENT runs, one a line (robot, up, sim)",
+    )
+    p.add_argument("--file", metavar="YAML", help="a dataflow file other than the packaged one")
+
+
+GRAPH = Command(
+    help="print the dataflow: nodes, their keys and rates, and where each runs (runtime/dataflow.yaml)",
+    run=_graph,
+    add_arguments=_graph_args,
+)

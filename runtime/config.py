@@ -237,8 +237,14 @@ class Config(Section):
     can: CanConfig = msgspec.field(default_factory=CanConfig)
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
-    # The node set `tileloc up` starts, by registered node name.
-    nodes: list[str] = msgspec.field(default_factory=lambda: ["localizer", "controller"])
+    # The node set `tileloc up` starts, by registered node name (default: the dataflow's `up`).
+    nodes: list[str] = msgspec.field(default_factory=lambda: _dataflow_nodes("up"))
+
+
+def _dataflow_nodes(deployment: str) -> list[str]:
+    from tileloc.runtime.dataflow import load_dataflow
+
+    return load_dataflow().deployment(deployment).nodes()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any], where: str = "") -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """Running a simulation: fast (lockstep, one process) and real time (one process per node).
 
-Both run the same node set (`node_set`): `sim`, the CAN driver `can` (with `sim.sensors: can`),
-the `localizer` and the `controller` (or the scripted `drive` stand-in). Nodes are resolved by
+Both run the same node set (`node_set`, the `sim` deployment of runtime/dataflow.yaml): `sim`, the
+CAN driver `can` (with `sim.sensors: can`), the `localizer` and the `controller` (or the scripted
+`drive` stand-in). Nodes are resolved by
 their registered names, exactly as `tileloc up` does, so the sim uses whatever is installed.
 """
 
@@ -23,6 +24,7 @@ from typing import Any
 import msgspec
 
 from tileloc.runtime.config import Config
+from tileloc.runtime.dataflow import config_lookup, load_dataflow
 from tileloc.runtime.keys import KEYS, key
 from tileloc.runtime.lockstep import Lockstep
 from tileloc.runtime.messages import IMAGE, JSON
@@ -45,21 +47,17 @@ def _registered(name: str) -> bool:
 
 
 def node_set(config: Config) -> tuple[list[str], list[str]]:
-    """(node names to run, notes on what was left out and why)."""
+    """(node names to run, notes on what was left out and why): the dataflow's `sim` deployment,
+    less the nodes that are not installed."""
     notes: list[str] = []
-    names = ["sim"]
-    if config.sim.sensors == "can":
-        names.append("can")
-    if _registered("localizer"):
-        names.append("localizer")
-    else:
+    names = load_dataflow().deployment("sim").nodes(config_lookup(config))
+    if "localizer" in names and not _registered("localizer"):
+        names.remove("localizer")
         notes.append("no `localizer` node installed: running without a localizer")
-    drive = config.sim.drive
-    if drive == "auto":
-        drive = "controller" if _registered("localizer") and _registered("controller") else "scripted"
-        if drive == "scripted":
-            notes.append("sim.drive=auto: scripted Lissajous drive (the controller needs a localizer)")
-    names.append("controller" if drive == "controller" else "drive")
+    auto = config.sim.drive == "auto"
+    if auto and "controller" in names and not (_registered("localizer") and _registered("controller")):
+        names[names.index("controller")] = "drive"
+        notes.append("sim.drive=auto: scripted Lissajous drive (the controller needs a localizer)")
     return names, notes
 
 

@@ -42,6 +42,14 @@ def test_install_stages_units_config_and_can_network(tmp_path: Path) -> None:
     units = root / "etc/systemd/system"
     for name in ("tileloc.target", "tileloc-router.service", "tileloc@.service"):
         assert (units / name).is_file()
+    # The target starts the dataflow's robot deployment, one tileloc@NODE unit each.
+    from tileloc.runtime.dataflow import load_dataflow
+
+    wants = [
+        line for line in (units / "tileloc.target").read_text().splitlines() if line.startswith("Wants=")
+    ]
+    robot = load_dataflow().deployment("robot").nodes()
+    assert wants == ["Wants=tileloc-router.service " + " ".join(f"tileloc@{n}.service" for n in robot)]
     network = (root / "etc/systemd/network/80-tileloc-can1.network").read_text()
     assert "Name=can1" in network and "BitRate=250000" in network
     can = (units / "tileloc@can.service.d/10-can.conf").read_text()
