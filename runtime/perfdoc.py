@@ -243,7 +243,7 @@ def render(results: list[dict[str, Any]], decisions: Mapping[str, Any]) -> str:
         lines += ["## Design decisions and their measured reasons", ""]
         for item in items:
             why, cited = fill(str(item.get("measured", "")).strip(), by_name)
-            line = f"- **{item['decision'].strip()}** {why}"
+            line = f"- **{item['decision'].strip()}**" + (f" {why}" if why else "")
             if cited:
                 line += " (" + ", ".join(f"run `{c}`, {by_name[c]['date'][:10]}" for c in cited) + ")"
             history = str(item.get("history", "")).strip()
