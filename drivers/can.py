@@ -16,8 +16,8 @@ Why it is built this way:
   framed here (profile helpers) and answers matched by index/subindex, several in flight.
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
-  deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
-  zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
+  deadman hold (`can.deadman_s` − `DEADMAN_MARGIN_S` for the tick, the bus and a late scheduler,
+  so zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
 - A new command goes out at the next tick (at most every `COMMAND_MIN_GAP_S`); an unchanged one,
   zeros included, is repeated at `can.rate_hz`. The controller changes its command at 20 Hz, and
   re-sending the same four values at 100 Hz was half the bus's frames for nothing; the repeat
@@ -63,7 +63,7 @@ from tileloc.runtime.node import Context, Input, Node
 from tileloc.units import NS, wrap_pi_trig
 
 # deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
-# (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
+# (a software-emulated VM is the slowest case the tests run: docs/performance.md)
 DEADMAN_MARGIN_S = 0.08
 # A changed command waits at least this long after the previous one: a flood of varying cmd/wheels
 # costs the bus no more than the former fixed 100 Hz cycle did.
@@ -473,7 +473,7 @@ class CanNode(Node):
         if ans.kind == "abort":
             self.ctx.count(f"sdo_aborts:{k.name}")
             if ans.index == r.command_index:
-                self._cmd_changed = True  # refused: again at the next tick (at most every 10 ms)
+                self._cmd_changed = True  # refused: again at the next tick (at most every COMMAND_MIN_GAP_S)
             self.ctx.set_detail(
                 f"last_abort:{k.name}", f"0x{ans.index:04X}:{ans.subindex} 0x{ans.abort_code:08X}"
             )

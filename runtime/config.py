@@ -81,9 +81,9 @@ class CompassConfig(Section):
     # Guaranteed half-width of |measured − true heading| the localizer assumes.
     bound_rad: Pos = 0.02
     # Age of a heading when it is stamped (device sampling to driver receive): the localizer widens
-    # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading. 30 ms: the
-    # CAN driver stamps SBG frames at its 200 Hz tick, behind the device's own cycle and, on a loaded
-    # machine, the scheduler (tileloc faults saw > 10 ms in real time at 1.3 rad/s turns).
+    # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading. The
+    # default covers the CAN driver stamping SBG frames at its tick, behind the device's own cycle
+    # and, on a loaded machine, the scheduler (docs/performance.md).
     latency_s: NonNeg = 0.03
 
 
@@ -113,8 +113,8 @@ class LocalizerConfig(Section):
     # Without images, publish a predicted estimate every this many seconds.
     predict_period_s: Pos = 0.1
     # Real time: the localizer's process runs SCHED_FIFO at this priority (1-99; 0: the normal
-    # scheduler), so the frame → estimate chain is not preempted by the other nodes (30 s sims at
-    # 10: latency p99 7.8-11.4 ms against 9.8-20.5). Off by default: on two shared cores it also held
+    # scheduler), so the frame → estimate chain is not preempted by the other nodes (its tail
+    # latency shrinks: docs/performance.md). Off by default: on two shared cores it also held
     # up the odometry backlog after a link loss. Needs CAP_SYS_NICE or LimitRTPRIO; refused, it
     # says so in health detail `sched`.
     realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)] = 0

@@ -425,8 +425,8 @@ class LocalizerNode(Node):
 
 def _same_pixels(a: np.ndarray, b: np.ndarray) -> bool:
     """Bit-identical frames. A sparse sample first: sensor noise makes every real frame differ
-    there, so the full comparison (both frames read, 600 kB at 640×480: 60 µs a frame) runs only
-    for a frame that is likely frozen."""
+    there, so the full comparison (both frames read in full) runs only for a frame that is likely
+    frozen."""
     fa, fb = a.reshape(-1), b.reshape(-1)
     step = max(1, fa.size // 512)
     return bool(np.array_equal(fa[::step], fb[::step]) and np.array_equal(a, b))

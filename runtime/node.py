@@ -285,10 +285,9 @@ def keep_freed_memory() -> bool:
     """Keep freed memory in the process instead of handing it back to the kernel (glibc only).
 
     A frame's images (300 KB each, a dozen live at once in the vision) are above glibc's mmap and
-    trim thresholds, so every frame mapped fresh pages and faulted them in: the localizer took
-    ~700 page faults per frame, 0.7 s of system time in 10 s, and its latency p50/p99 were
-    8.6/14.8 ms; with the thresholds raised, 48 faults per second and 6.3/10.8 ms. The memory
-    kept is the working set of one frame. Returns whether glibc took the settings.
+    trim thresholds, so every frame mapped fresh pages and faulted them in, hundreds of page faults
+    a frame in the localizer (docs/performance.md). The memory kept is the working set of one
+    frame. Returns whether glibc took the settings.
     """
     try:
         import ctypes

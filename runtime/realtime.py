@@ -97,8 +97,8 @@ def one_opencv_thread() -> None:
 
     The nodes run side by side on few cores (two on this machine, the robot's are shared too), so
     OpenCV's parallel loops wait for a worker thread that another node's process holds: with the
-    other core busy, vision took 2.8 ms median and 17.7 ms p99 with OpenCV's default 2 threads,
-    1.9 ms and 9.0 ms with one (1.5 ms either way on an idle machine).
+    other core busy, the vision's tail latency doubled with OpenCV's default threads, and one
+    thread costs nothing on an idle machine.
     """
     cv2 = sys.modules.get("cv2")  # only where the node's own imports brought it in
     if cv2 is not None:
@@ -158,8 +158,8 @@ async def run_node(
 
     host.start()
     # Everything built so far (modules, the node's tables and caches) lives as long as the process:
-    # out of the collector's sight, a full collection no longer walks it. Measured in the
-    # localizer: two full collections in 30 s took 56 and 77 ms, a frame's latency each.
+    # out of the collector's sight, a full collection no longer walks it (in the localizer each
+    # had cost a frame's latency: docs/performance.md).
     gc.collect()
     gc.freeze()
     if host.node.realtime_priority:

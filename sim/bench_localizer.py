@@ -1,7 +1,7 @@
 """`tileloc bench localizer`: µs per predict+contract step of the tile localizer.
 
 One step = one ``Localizer.on_observation`` at a new stamp: it predicts the set from the state's
-time (20 ms earlier, the last odometry sample) and contracts it with the view, q-relaxed, then
+time (one odometry period earlier, the last sample) and contracts it with the view, q-relaxed, then
 reduces the boxes. The run is a Lissajous path at 50 Hz with bounded noise on odometry, compass and
 views, so the set has its steady-state shape (main box plus q-relaxation fall-backs).
 

@@ -30,7 +30,7 @@ _REPEATS = 3
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="primary: frames per condition (default 150)")
     parser.add_argument(
-        "--hough-frames", type=int, default=15, help="hough: frames per condition (it is ~20-50x slower)"
+        "--hough-frames", type=int, default=15, help="hough: frames per condition (it is much slower)"
     )
 
 

@@ -20,8 +20,7 @@ def spin_opencv_workers() -> bool:
 
     The lockstep runs every node on one thread, so OpenCV's second thread is idle between two of
     its calls (the render's warp, the vision's) and had fallen asleep by the next one; waking it
-    took 0.1-0.2 ms a frame here (the render's warp: 430-600 µs after 3 ms of other work, 355-415
-    polling, 370-410 back to back). Only the fast mode, which has the machine to itself: in real
+    cost more than the polling does (docs/performance.md). Only the fast mode, which has the machine to itself: in real
     time the nodes share the cores and run one OpenCV thread each (one_opencv_thread). False, and
     nothing done, when cv2 was already loaded; the setting is not passed on to child processes.
     """

@@ -187,13 +187,13 @@ class SimNode(Node):
                 self.ctx.log.warning("event", f"sim: event failed: {exc!r}")
 
     async def _sleep_until(self, wake_ns: int) -> None:
-        """Sleep until `wake_ns` on the runtime clock, to within ~0.1 ms rather than asyncio's 1 ms.
+        """Sleep until `wake_ns` on the runtime clock, more precisely than asyncio's loop does.
 
-        The event loop waits in whole milliseconds, rounded up: a frame then went out up to 1 ms
-        after its stamp, every frame, which the localizer's latency counts (stamp → estimate).
-        The last _PRECISE_SLEEP_S is a blocking nanosleep: little else of this node's waits on its
-        loop meanwhile (health once a second; `cmd/wheels` is ignored in CAN mode and waits at most
-        those 2 ms in direct mode).
+        The event loop waits in whole milliseconds, rounded up: a frame then went out up to a
+        millisecond after its stamp, every frame, which the localizer's latency counts (stamp →
+        estimate). The last _PRECISE_SLEEP_S is a blocking nanosleep: little else of this node's
+        waits on its loop meanwhile (health once a second; `cmd/wheels` is ignored in CAN mode and
+        waits at most that long in direct mode).
         """
         delay_s = (wake_ns - self.ctx.now_ns()) / NS
         if delay_s > _PRECISE_SLEEP_S:
@@ -209,9 +209,8 @@ class SimNode(Node):
 
         The simulator stands in for the physical world, which costs a robot no CPU; here it shares
         the cores with the nodes it feeds, and its physics, CAN emulation and rendering ahead
-        preempted the localizer. Niced, it yields: in back-to-back 20 s runs the frame → estimate
-        latency p99 went from 15.6 and 11.2 ms to 14.1 and 8.7 ms, and frames still went out on
-        time (frame age p99 6.7 and 5.5 ms against 9.8 and 6.3).
+        preempted the localizer. Niced, it yields: the frame → estimate latency's tail shrinks and
+        frames still go out on time (docs/performance.md).
         """
         nice = self.config.sim.nice
         if not nice:

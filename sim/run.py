@@ -222,10 +222,9 @@ class ZenohRecorder:
             self.dropped += 1
 
     def _run(self) -> None:
-        # The writer yields to the nodes: PNG-encoding a kept frame is ~10 ms of CPU, beside the
-        # localizer's work on that frame (the kept frames were the latency's slowest tenth, +0.4 and
-        # +1.2 ms median in two runs; +0.5 and +0.3 with the writer niced). Timestamps are taken
-        # on receipt, so a late write moves none.
+        # The writer yields to the nodes: PNG-encoding a kept frame costs more CPU than the
+        # localizer's work on that frame, and un-niced it made the kept frames the latency's slowest.
+        # Timestamps are taken on receipt, so a late write moves none.
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), RECORDER_NICE)
         except (OSError, AttributeError):  # not Linux: the thread keeps the process's priority

@@ -1,8 +1,8 @@
 """Outward-rounded float interval arithmetic for the localizer's hot path.
 
-Why not codac here: codac 2.1.2's Python bindings cost about 1.8 µs per interval operation (pybind11
-call overhead), and one predict+contract step needs a few dozen operations per box, several boxes per
-hypothesis. Plain floats with explicit outward rounding are several times faster and just as
+Why not codac here: each interval operation through codac's Python bindings pays pybind11's call
+overhead, and one predict+contract step needs a few dozen operations per box, several boxes per
+hypothesis (`tileloc bench localizer` compares the two). Plain floats with explicit outward rounding are several times faster and just as
 guaranteed, because every operation used here is either exact or correctly rounded:
 
 - ``+ - * /`` on floats are correctly rounded (IEEE 754, round to nearest), so the exact result lies

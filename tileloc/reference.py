@@ -1,7 +1,7 @@
 """codac reference implementations: the brute-force check, the pure-codac baseline, the original relation.
 
 The localizer's hot path (``tileloc.contractors``) uses hand-rolled outward-rounded floats because
-codac's Python bindings cost ~2 µs per call (see ``tileloc.intervals``). This module expresses the
+every call through codac's Python bindings pays their overhead (see ``tileloc.intervals``). This module expresses the
 same constraints with codac's own machinery, independently of that code, so the tests can compare:
 
 - ``equivalence_contractor(y_box)``: "x ~ y" written the way tile-math.md states it, as a CtcUnion

@@ -24,8 +24,8 @@ API::
   Order, as in a real camera: radiance (texture × light × shadow) → optics (tilt, lens, blur, motion)
   → exposure → noise → 8-bit quantisation → JPEG.
 - `rng` (numpy Generator) drives the only per-frame randomness, the sensor noise: same seed, same
-  image. Noise is drawn as a random crop/sign of a fixed bank of Gaussian noise (drawing 300 k
-  normals costs 3 ms, a crop costs ~0.1 ms); within a frame it is white, across frames the crops
+  image. Noise is drawn as a random crop/sign of a fixed bank of Gaussian noise (a crop is far
+  cheaper than drawing 300 k normals a frame); within a frame it is white, across frames the crops
   differ. Random *choices* of effects (angles, strengths) belong to the caller, e.g. `sample_case`.
 - `FloorRenderer(camera, floor)` holds the precomputed texture and maps; `render` caches renderers.
 
@@ -217,7 +217,7 @@ class FloorRenderer:
         self.texels_per_tile = int(texels_per_tile or max(8, round(camera.px_per_tile)))
         self.period_tiles = floor.atlas_tiles
         atlas = build_texture(floor, self.texels_per_tile)
-        # Warping with BORDER_WRAP is 5-10x slower than an in-bounds warp: pad the atlas periodically
+        # Warping with BORDER_WRAP is several times slower than an in-bounds warp: pad the atlas periodically
         # by more than the frame's reach, and sample at (translation mod period) + pad instead.
         v, u = np.array([0, 0, camera.height - 1, camera.height - 1.0]), np.array([0, camera.width - 1.0] * 2)
         a1, a2 = camera.pixel_to_robot(u, v)
@@ -354,7 +354,7 @@ class FloorRenderer:
 
         A Gaussian blur commutes with a warp that is a similarity (rotation, uniform scale): blur
         the texture by σ·texels per pixel once and every frame's warp yields the defocused frame,
-        instead of a 2-D filter per frame (0.45 ms of the default sim camera's 1.2). Only for an
+        instead of a 2-D filter per frame (a third of the render's time). Only for an
         affine pinhole camera with square pixels and no tilt; cached per σ (the simulator's
         camera has one). Against the per-frame blur (default sim camera, no noise): 0.38 grey
         level rms inside the frame, at most 6 on grout edges (blur then interpolate, not the

@@ -2,9 +2,9 @@
 and the robust fit.
 
 Why compiled: written with NumPy and OpenCV, steps 1 and 3–4 of the primary method were ~70 calls
-on small arrays a frame, each a few µs of dispatch, and ~15 passes over the rotated frame. Run once
-every 33 ms in real time, after the other nodes had the core, every call and every array came in
-cold and the vision took twice its back-to-back time. Here the fold reads the rotated frame once
+on small arrays a frame, each paying NumPy's dispatch, and ~15 passes over the rotated frame. Run
+once a frame period in real time, after the other nodes had the core, every call and every array
+came in cold and the vision took twice its back-to-back time. Here the fold reads the rotated frame once
 (taking the Sobel derivatives itself) and writes only the block sums, and the fit is one call.
 Same arithmetic as the array version it replaced (sums in float64): on 1100 simulated frames the
 observations agree to 1.3e-8 tile and the bounds to 8e-6 of themselves.
@@ -234,7 +234,7 @@ def orientation_sums(jf: np.ndarray) -> np.ndarray:
     Per row, three loops: the derivatives over the whole row (a contiguous loop that vectorises;
     half of them are not used), the terms of every other pixel (into a buffer: the divisions
     pipeline), and their sums in pixel order. The result is bit for bit that of one loop summing
-    as it goes, in two thirds of its time (97 µs against 145 at 320×240 on this machine).
+    as it goes, in two thirds of its time (docs/performance.md).
     """
     h, w = jf.shape
     nan_px = 0
