@@ -1,4 +1,4 @@
-"""`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision (issue 4).
+"""`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision.
 
 Both methods run on the same frames: the robustness set of `tileloc.render.sample_case` (every
 condition, every heading, every offset) on a fixed seed, 640×480. Timing is of `observe()` alone,

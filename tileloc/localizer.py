@@ -1,4 +1,4 @@
-"""Guaranteed localization on a floor of identical square tiles (issue 3).
+"""Guaranteed localization on a floor of identical square tiles.
 
 The state is a set of boxes in (x1, x2, x3): position in tile units (metres / L) and heading in
 radians, read modulo 2π (tile-math.md). Inputs are time-stamped (integer ns) and each one first

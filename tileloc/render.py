@@ -32,7 +32,7 @@ API::
 Lens distortion is a property of the camera (`CameraModel.dist`): render with the true camera and
 observe with the model the vision is given (equal, or not when testing unmodelled distortion).
 
-`sample_case(condition, rng)` draws one frame of the vision robustness set (issue 4): pose, floor,
+`sample_case(condition, rng)` draws one frame of the vision robustness set: pose, floor,
 effects, the true camera and the camera model given to the observer; `ROBUSTNESS_CONDITIONS` lists
 the conditions. Tests and the benchmark both use it.
 """
@@ -562,7 +562,7 @@ def render(
 
 
 # --------------------------------------------------------------------------------------------------
-# The vision robustness set (issue 4). Conditions are drawn from small discrete sets of floors so
+# The vision robustness set. Conditions are drawn from small discrete sets of floors so
 # the texture cache stays useful; poses cover every heading in [0, 2π) and every offset.
 
 ROBUSTNESS_CONDITIONS: tuple[str, ...] = (

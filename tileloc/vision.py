@@ -1,4 +1,4 @@
-"""Tile parameters y from one downward camera image (issue 4; conventions: tile-math.md).
+"""Tile parameters y from one downward camera image (conventions: tile-math.md).
 
 Public interface::
 

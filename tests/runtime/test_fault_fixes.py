@@ -1,4 +1,4 @@
-"""Fixes the fault suite (issue 9) led to, each checked where it lives: the localizer node refuses
+"""Fixes the fault suite led to, each checked where it lives: the localizer node refuses
 frozen frames, re-bases on a backward clock step, widens odometry bounds on wheel/gyro
 disagreement and queues odometry; the real-time mailbox hands inputs over in arrival order."""
 
