@@ -33,6 +33,8 @@ class NodeDecl:
     outputs: dict[str, Rate]
     tick: Rate = None
     device: str = ""
+    # Other nodes that talk to this node's device (the sim's emulated CAN bus serves `can`).
+    device_serves: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,7 @@ def parse_dataflow(doc: Mapping[str, Any]) -> Dataflow:
             outputs={str(k): _rate(v, f"{where}.outputs.{k}") for k, v in outs.items()},
             tick=_rate(d.get("tick"), f"{where}.tick"),
             device=str(d.get("device", "")),
+            device_serves=_names(d.get("device_serves"), f"{where}.device_serves"),
         )
         for k in (*decl.inputs, *decl.outputs):
             try:
@@ -153,6 +156,10 @@ def parse_dataflow(doc: Mapping[str, Any]) -> Dataflow:
             except KeyError:
                 raise DataflowError(f"{where}: {k!r} is not a key ({', '.join(KEYS)})") from None
         nodes[name] = decl
+    for decl in nodes.values():
+        for other in decl.device_serves:
+            if other not in nodes:
+                raise DataflowError(f"nodes.{decl.name}.device_serves: {other!r} is not a declared node")
     tools = {
         name: ToolDecl(name, str(d.get("what", "")), _names(d.get("inputs"), f"tools.{name}.inputs"))
         for name, d in (doc.get("tools") or {}).items()
@@ -248,11 +255,24 @@ def _q(s: str) -> str:
     return '"' + s.replace('"', r"\"") + '"'
 
 
+def _hz(rate: Rate, lookup: Callable[[str], Any] | None) -> str:
+    """A short rate label for the picture: `30 Hz`, `per frame`."""
+    if rate is None:
+        return ""
+    if isinstance(rate, float):
+        return f"{rate:g} Hz"
+    if rate.startswith("per "):
+        return "per frame" if rate == "per camera/image" else rate
+    return f"{float(lookup(rate)):g} Hz" if lookup is not None else rate
+
+
 def to_dot(df: Dataflow, lookup: Callable[[str], Any] | None = None) -> str:
-    """Graphviz dot: a cluster per host, nodes as boxes, keys as ellipses, rates on the edges."""
+    """Graphviz dot: a cluster per host, nodes as boxes, one edge per key from each writer to each
+    reader (labelled with the key and its rate); keys nobody reads go to the laptop's tools."""
     out = [
         "digraph tileloc {",
-        '  rankdir=LR; fontname="Helvetica"; node [fontname="Helvetica"]; edge [fontname="Helvetica", fontsize=9];',
+        '  rankdir=LR; nodesep=0.3; ranksep=0.6; fontname="Helvetica";',
+        '  node [fontname="Helvetica", fontsize=11]; edge [fontname="Helvetica", fontsize=9];',
     ]
     placed: set[str] = set()
     for host in df.hosts:
@@ -267,31 +287,42 @@ def to_dot(df: Dataflow, lookup: Callable[[str], Any] | None = None) -> str:
             out.append(
                 f"    {_q('node:' + n)} [label={_q(label)}, shape=box, style=filled, fillcolor=lightblue];"
             )
-            dev = df.nodes[n].device
-            if dev:
-                out.append(f"    {_q('dev:' + n)} [label={_q(dev)}, shape=cds, fontsize=9];")
+            if df.nodes[n].device:
+                out.append(f"    {_q('dev:' + n)} [label={_q(df.nodes[n].device)}, shape=cds, fontsize=9];")
             placed.add(n)
-        for t in tools:
-            out.append(f"    {_q('tool:' + t)} [label={_q(t)}, shape=box, style=dashed];")
+        if tools:
+            label = "\\n".join(tools)
+            out.append(f"    {_q('tools:' + host)} [label={_q(label)}, shape=box, style=dashed];")
         out.append("  }")
-    keys = sorted({k for n in df.nodes.values() for k in (*n.inputs, *n.outputs)})
-    for k in keys:
-        out.append(f"  {_q('key:' + k)} [label={_q(k)}, shape=ellipse, fontsize=10];")
+    readers: dict[str, list[str]] = {}
+    for n in df.nodes.values():
+        for k in n.inputs:
+            readers.setdefault(k, []).append(n.name)
+    writers = {k for n in df.nodes.values() for k in n.outputs}
+    tool_hosts = [d.host for d in df.deployments.values() if d.tools]
     for n in df.nodes.values():
         if n.device:
-            out.append(f"  {_q('dev:' + n.name)} -> {_q('node:' + n.name)} [dir=both, style=dashed];")
+            out.append(
+                f"  {_q('dev:' + n.name)} -> {_q('node:' + n.name)} [dir=both, style=dashed, arrowsize=0.6];"
+            )
+            for other in n.device_serves:
+                out.append(
+                    f"  {_q('dev:' + n.name)} -> {_q('node:' + other)} [dir=both, style=dashed, arrowsize=0.6];"
+                )
         for k, r in n.outputs.items():
-            out.append(f"  {_q('node:' + n.name)} -> {_q('key:' + k)} [label={_q(rate_text(r, lookup))}];")
-        for k in n.inputs:
-            out.append(f"  {_q('key:' + k)} -> {_q('node:' + n.name)};")
-    if df.tools:
-        out.append(
-            f"  {_q('key:**')} [label={_q('every key (**)')}, shape=ellipse, style=dotted, fontsize=10];"
-        )
-    for t in df.tools.values():
-        for k in t.inputs:
-            src = "key:**" if k == "**" or k not in keys else "key:" + k
-            out.append(f"  {_q(src)} -> {_q('tool:' + t.name)} [style=dotted];")
+            hz = _hz(r, lookup)
+            label = f"{k}\\n{hz}" if hz else k
+            for reader in readers.get(k, []):
+                if reader != n.name:
+                    out.append(f"  {_q('node:' + n.name)} -> {_q('node:' + reader)} [label={_q(label)}];")
+            if k not in readers and tool_hosts:
+                out.append(
+                    f"  {_q('node:' + n.name)} -> {_q('tools:' + tool_hosts[0])} [label={_q(label)}, style=dotted];"
+                )
+    for k in sorted(set(readers) - writers):  # keys from outside the graph (an operator's estop)
+        out.append(f"  {_q('ext:' + k)} [label={_q(k)}, shape=plaintext, fontsize=10];")
+        for reader in readers[k]:
+            out.append(f"  {_q('ext:' + k)} -> {_q('node:' + reader)};")
     out.append("}")
     return "\n".join(out) + "\n"
 

@@ -47,6 +47,7 @@ nodes:
       the simulated Saturn (sim/nodes.py): world, camera render, and the CAN emulator the can node
       talks to; with sim.sensors=direct it publishes the compass and odometry itself
     device: emulated CAN bus (2 Roboteq, SBG)
+    device_serves: [can]
     inputs: [cmd/wheels]
     outputs:
       camera/image: camera.fps

@@ -111,10 +111,18 @@ def test_text_and_dot_show_every_node_key_and_rate() -> None:
     assert "-> camera/image  30 Hz (camera.fps)" in text
     for n in DF.nodes.values():
         assert f"  {n.name}  [" in text
-        for k in n.outputs:
-            assert f'"node:{n.name}" -> "key:{k}"' in dot
-        for k in n.inputs:
-            assert f'"key:{k}" -> "node:{n.name}"' in dot
+        assert f'"node:{n.name}" [' in dot
+    # One edge per key from each writer to each reader, labelled with the key and its rate.
+    assert '"node:camera" -> "node:localizer" [label="camera/image\\n30 Hz"]' in dot
+    assert '"node:controller" -> "node:can" [label="cmd/wheels\\n20 Hz"]' in dot
+    assert '"node:localizer" -> "node:controller" [label="state/estimate\\nper frame"]' in dot
+    for writer in DF.nodes.values():
+        for k in writer.outputs:
+            for reader in DF.nodes.values():
+                if k in reader.inputs and reader is not writer:
+                    assert f'"node:{writer.name}" -> "node:{reader.name}" [label="{k}\\n' in dot
+    assert '"dev:sim" -> "node:can"' in dot  # the emulated CAN bus
+    assert '"ext:cmd/estop" -> "node:can"' in dot
     assert dot.count("{") == dot.count("}")
 
 
