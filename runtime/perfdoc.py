@@ -270,7 +270,7 @@ def _run(args: argparse.Namespace) -> int:
             command = list(args.cmd)
             if command[:1] == ["--"]:
                 command = command[1:]
-            if not args.name or not command:
+            if not command:
                 print("tileloc perf record NAME -- COMMAND...", file=sys.stderr)
                 return 2
             print(record(args.name, command, results_dir))
@@ -283,15 +283,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "action", choices=["doc", "record"], help="doc: write docs/performance.md; record: run and save"
-    )
-    p.add_argument("name", nargs="?", help="record: the result's name (docs/results/NAME.json)")
-    p.add_argument("cmd", nargs=argparse.REMAINDER, help="record: -- the command to run (with --json)")
-    p.add_argument("--results", default=str(RESULTS_DIR), help=f"result files (default {RESULTS_DIR})")
-    p.add_argument(
-        "-o", "--output", default=str(DOC_PATH), help=f"doc: the page to write (default {DOC_PATH})"
-    )
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    doc = sub.add_parser("doc", help="write docs/performance.md from the saved results")
+    doc.add_argument("-o", "--output", default=str(DOC_PATH), help=f"the page to write (default {DOC_PATH})")
+    rec = sub.add_parser("record", help="run a command with --json and save its result, wrapped")
+    rec.add_argument("name", help="the result's name (RESULTS/NAME.json)")
+    rec.add_argument("cmd", nargs=argparse.REMAINDER, help="-- the command to run (with --json)")
+    for q in (doc, rec):
+        q.add_argument("--results", default=str(RESULTS_DIR), help=f"result files (default {RESULTS_DIR})")
 
 
 PERF = Command(
