@@ -104,3 +104,21 @@ def test_the_repositorys_page_is_the_generators_output(tmp_path: Path) -> None:
     results = ROOT / "docs/results"
     out = generate(results, tmp_path / "performance.md")
     assert out.read_text() == (ROOT / "docs/performance.md").read_text(), "run `tileloc perf doc`"
+
+
+def test_the_command_line_records_and_writes_where_told(tmp_path: Path) -> None:
+    import subprocess
+
+    cli = [sys.executable, "-m", "tileloc.runtime.cli", "perf"]
+    res, page = tmp_path / "res", tmp_path / "perf.md"
+    probe = [sys.executable, "-c", "print('{\"median_ms\": 2.5}')"]
+    done = subprocess.run(
+        [*cli, "record", "--results", str(res), "p", "--", *probe], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    done = subprocess.run(
+        [*cli, "doc", "--results", str(res), "-o", str(page)], capture_output=True, text=True
+    )
+    assert done.returncode == 0, done.stderr
+    row = next(line for line in page.read_text().splitlines() if line.startswith("| p | "))
+    assert row.endswith("| 2.5 |")
