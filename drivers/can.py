@@ -16,8 +16,8 @@ Why it is built this way:
   framed here (profile helpers) and answers matched by index/subindex, several in flight.
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
-  deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
-  zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
+  deadman hold (`can.deadman_s` − `DEADMAN_MARGIN_S` for the tick, the bus and a late scheduler,
+  so zeros reach the bus within `can.deadman_s`). Commands are clamped to `robot.max_wheel_speed_m_s` and the EDS limits.
 - A new command goes out at the next tick (at most every `COMMAND_MIN_GAP_S`); an unchanged one,
   zeros included, is repeated at `can.rate_hz`. The controller changes its command at 20 Hz, and
   re-sending the same four values at 100 Hz was half the bus's frames for nothing; the repeat
@@ -60,10 +60,10 @@ from tileloc.drivers.can_profile import (
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Compass, Estop, Odometry, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
+from tileloc.units import NS, wrap_pi_trig
 
-NS = 1_000_000_000
 # deadman hold = deadman_s − this: room for one tick, the bus, and a scheduler running the node late
-# (in the QEMU VM test without KVM, zeros came 6-74 ms after the hold; 50 ms was not enough)
+# (a software-emulated VM is the slowest case the tests run: docs/performance.md)
 DEADMAN_MARGIN_S = 0.08
 # A changed command waits at least this long after the previous one: a flood of varying cmd/wheels
 # costs the bus no more than the former fixed 100 Hz cycle did.
@@ -78,10 +78,6 @@ CAN_ERR_BUSOFF = 0x40  # Linux can/error.h error class bits (in an error frame's
 FORBIDDEN_INTERFACES = {"udp_multicast"}  # its traffic leaves the host: never on a robot
 RX_STAMP_MAX_AGE_S = 1.0  # a receive time older than this at the drain is not believed
 RX_STAMP_AHEAD_S = 0.002  # nor one ahead of the node's clock by more than this
-
-
-def wrap_angle(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 @dataclass
@@ -477,7 +473,7 @@ class CanNode(Node):
         if ans.kind == "abort":
             self.ctx.count(f"sdo_aborts:{k.name}")
             if ans.index == r.command_index:
-                self._cmd_changed = True  # refused: again at the next tick (at most every 10 ms)
+                self._cmd_changed = True  # refused: again at the next tick (at most every COMMAND_MIN_GAP_S)
             self.ctx.set_detail(
                 f"last_abort:{k.name}", f"0x{ans.index:04X}:{ans.subindex} 0x{ans.abort_code:08X}"
             )
@@ -585,7 +581,7 @@ class CanNode(Node):
             self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
             return
         s = self.profile.sbg
-        heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
+        heading = wrap_pi_trig(s.heading_sign * values["YAW"] + s.heading_offset_rad)
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)

@@ -29,8 +29,8 @@ import msgspec
 
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
+from tileloc.units import NS
 
-NS = 1_000_000_000
 WORLD = "world"
 BASE = "base_link"
 TRUTH = "truth"

@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from tileloc.runtime import messages as m
+from tileloc.units import NS
 
-NS = 1_000_000_000
 MAP, ODOM, BASE, CAMERA = "map", "odom", "base_link", "camera"
 
 POSE_T = "geometry_msgs/msg/PoseWithCovarianceStamped"

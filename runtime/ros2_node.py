@@ -25,8 +25,7 @@ from tileloc.runtime import ros2
 from tileloc.runtime.config import Config
 from tileloc.runtime.messages import Estimate, Image, Odometry, WheelCommand, encode
 from tileloc.runtime.node import Context, Input, Node
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 def twist_to_wheels(

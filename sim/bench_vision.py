@@ -1,4 +1,4 @@
-"""`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision (issue 4).
+"""`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision.
 
 Both methods run on the same frames: the robustness set of `tileloc.render.sample_case` (every
 condition, every heading, every offset) on a fixed seed, 640×480. Timing is of `observe()` alone,
@@ -30,7 +30,7 @@ _REPEATS = 3
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="primary: frames per condition (default 150)")
     parser.add_argument(
-        "--hough-frames", type=int, default=15, help="hough: frames per condition (it is ~20-50x slower)"
+        "--hough-frames", type=int, default=15, help="hough: frames per condition (it is much slower)"
     )
 
 
