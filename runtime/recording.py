@@ -480,12 +480,19 @@ def read_mcap(path: str | Path, keys: set[str] | None = None, *, images: bool = 
 
 
 # -- a writer in its own process ---------------------------------------------------------------
-def _writer_process(conn: Any, path: str, kwargs: dict[str, Any]) -> None:
-    """The child's loop: batches of (key, payload, encoding, t_ns) in, a McapWriter out."""
+def _writer_main() -> None:
+    """The writer child (`python -c ...`, see ProcessWriter): argv holds its two pipe ends; it
+    gets (path, kwargs), then batches of (key, payload, encoding, t_ns) until None."""
+    import sys
+    from multiprocessing.connection import Connection
+
+    conn_in = Connection(int(sys.argv[1]), writable=False)
+    conn_out = Connection(int(sys.argv[2]), readable=False)
+    path, kwargs = conn_in.recv()
     writer = McapWriter(path, **kwargs)
     failed = 0
     try:
-        while (batch := conn.recv()) is not None:
+        while (batch := conn_in.recv()) is not None:
             for key, payload, encoding, t_ns in batch:
                 try:
                     writer._write(key, payload, encoding, t_ns, counted=True)
@@ -494,34 +501,47 @@ def _writer_process(conn: Any, path: str, kwargs: dict[str, Any]) -> None:
                     log.warning("recorder: %s: %s", key, exc)
     finally:
         writer.close()
-        conn.send({"written": writer.written, "failed": failed})
-        conn.close()
+        conn_out.send({"written": writer.written, "failed": failed})
 
 
 class ProcessWriter:
-    """`McapWriter`'s interface, the writing in a child process (spawned: safe beside the
-    parent's threads), so none of the conversion, encoding and compression competes with the
+    """`McapWriter`'s interface, the writing in a child process, so none of the conversion, encoding and compression competes with the
     caller for the GIL. `write` only appends to a batch; full batches go down a pipe, whose
     sends block when the child is behind (back-pressure: nothing is dropped; a fast run simply
     waits). Skipped images (`image_every`) are skipped here, before they cross.
+
+    The child is a fresh interpreter started with subprocess, not multiprocessing: a fork would
+    copy the parent's threads' locks, and multiprocessing's spawn re-imports the caller's
+    __main__ (a script without a main guard would run twice).
     """
 
     BATCH_MESSAGES = 512
     BATCH_BYTES = 1 << 20
 
     def __init__(self, path: str | Path, *, image_every: int = 1, **kwargs: Any) -> None:
-        import multiprocessing as mp
+        import os
+        import subprocess
+        import sys
+        from multiprocessing.connection import Connection
 
         if image_every < 0:
             raise ValueError(f"image_every must be >= 0, got {image_every}")
         self.path = Path(path)
         self.image_every = image_every
         kwargs = {**kwargs, "image_every": 1, "background": False}
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_writer_process, args=(child, str(path), kwargs), name="mcap-writer", daemon=True)
-        self._proc.start()
-        child.close()
+        down_r, down_w = os.pipe()  # parent → child
+        up_r, up_w = os.pipe()  # child → parent
+        code = "from tileloc.runtime.recording import _writer_main; _writer_main()"
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", code, str(down_r), str(up_w)], pass_fds=(down_r, up_w), close_fds=True
+            )
+        finally:
+            os.close(down_r)
+            os.close(up_w)
+        self._conn = Connection(down_w, readable=False)
+        self._reply = Connection(up_r, writable=False)
+        self._conn.send((str(path), kwargs))
         self._batch: list[tuple[str, bytes, str, int]] = []
         self._batch_bytes = 0
         self._image_seen: dict[str, int] = {}
@@ -560,13 +580,17 @@ class ProcessWriter:
         try:
             self._flush()
             self._conn.send(None)
-            result = self._conn.recv()
+            result = self._reply.recv()
             self.written, self.failed = int(result["written"]), int(result["failed"])
         except (EOFError, OSError) as exc:
             raise RuntimeError(f"the MCAP writer process for {self.path} died: {exc}") from None
         finally:
-            self._proc.join(timeout=60)
             self._conn.close()
+            self._reply.close()
+            try:
+                self._proc.wait(timeout=60)
+            except Exception:  # a stuck child must not hang the caller
+                self._proc.kill()
 
     def __enter__(self) -> ProcessWriter:
         return self

@@ -215,3 +215,21 @@ def test_unknown_key_is_stored_schemaless(tmp_path: Path) -> None:
         Record("custom/thing", b'{"a":1}', m.JSON, 5),
         Record("custom/blob", b"\x01\x02", "application/octet-stream", 6),
     ]
+
+
+def test_process_writer_gives_the_same_records(tmp_path: Path) -> None:
+    """The fast run's writer: a child process, fed batches; what comes back is what went in."""
+    from tileloc.runtime.recording import ProcessWriter
+
+    path = tmp_path / "run.mcap"
+    recs = _traffic() * 300  # several batches
+    recs = [Record(r.key, r.payload, r.encoding, i) for i, r in enumerate(recs)]
+    w = ProcessWriter(path, image_every=2)
+    for r in recs:
+        w.write(r.key, r.payload, r.encoding, r.log_time_ns)
+    w.close()
+    imgs = [r for r in recs if r.key == "camera/image"]
+    kept = [r for r in recs if r.key != "camera/image"] + imgs[::2]
+    assert w.failed == 0 and w.skipped_images == len(imgs) - len(imgs[::2])
+    key = lambda r: (r.log_time_ns, r.key)  # noqa: E731
+    assert sorted(read_mcap(path), key=key) == sorted(kept, key=key)
