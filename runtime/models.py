@@ -7,10 +7,10 @@ the localizer's idea of that camera can never drift apart.
 
 from __future__ import annotations
 
+from tileloc.camera import CameraModel
 from tileloc.control import ControlParams, Lissajous
 from tileloc.localizer import LocalizerParams
 from tileloc.runtime.config import Config, ConfigError
-from tileloc.vision import CameraModel
 
 
 def camera_model(config: Config) -> CameraModel:

@@ -1,6 +1,6 @@
 """`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision (issue 4).
 
-Both methods run on the same frames: the robustness set of `tileloc.render.sample_case` (every
+Both methods run on the same frames: the robustness set of `tileloc.robustness.sample_case` (every
 condition, every heading, every offset) on a fixed seed, 640×480. Timing is of `observe()` alone,
 on one core (cv2.setNumThreads(1)); rendering is not timed. Errors are modulo the symmetries
 (`tileloc.vision.component_errors`), position in pixels (tile units × px_per_tile), heading in
@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 
 from tileloc.geometry import canonicalize
-from tileloc.render import ROBUSTNESS_CONDITIONS, render, sample_case
+from tileloc.render import render
+from tileloc.robustness import ROBUSTNESS_CONDITIONS, sample_case
 from tileloc.runtime.bench import Bench
 from tileloc.vision import CameraModel, TileObserver, component_errors
 

@@ -32,149 +32,11 @@ import cv2
 import numpy as np
 
 from tileloc import vision_kernels as kernels
+from tileloc.camera import CameraModel
 from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
 
 HALF_PI = math.pi / 2.0
 QUARTER_PI = math.pi / 4.0
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """A downward camera: image size, scale, optional intrinsics/distortion, and its mount on R.
-
-    `px_per_tile` is the scale at the principal point in ideal (undistorted) pixels along u.
-    `fx`, `fy` are only needed with lens distortion (to normalise pixels) or to describe the
-    perspective of a tilted camera; without them the renderer assumes a focal length of `width` px.
-    """
-
-    width: int
-    height: int
-    px_per_tile: float
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
-    dist: tuple[float, ...] | None = None
-    mount_offset_tiles: tuple[float, float] = (0.0, 0.0)
-    mount_yaw_rad: float = 0.0
-
-    def __post_init__(self) -> None:
-        if int(self.width) != self.width or int(self.height) != self.height:
-            raise ValueError(f"camera width/height must be integers, got {self.width}x{self.height}")
-        if self.width < 16 or self.height < 16:
-            raise ValueError(f"camera image too small: {self.width}x{self.height} (need at least 16x16)")
-        if not (math.isfinite(self.px_per_tile) and self.px_per_tile > 0):
-            raise ValueError(f"px_per_tile must be a positive finite number, got {self.px_per_tile}")
-        for name in ("fx", "fy"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive, got {value}")
-        if self.dist is not None:
-            if self.fx is None:
-                raise ValueError("lens distortion needs the focal length fx (to normalise pixel coordinates)")
-            if len(self.dist) not in (4, 5):
-                raise ValueError(f"dist must be OpenCV (k1, k2, p1, p2[, k3]), got {len(self.dist)} values")
-            object.__setattr__(self, "dist", tuple(float(d) for d in self.dist))
-        if len(self.mount_offset_tiles) != 2:
-            raise ValueError("mount_offset_tiles must be a pair (a1, a2) in tile units")
-        object.__setattr__(self, "mount_offset_tiles", tuple(float(a) for a in self.mount_offset_tiles))
-
-    # ----------------------------------------------------------------------------------------------
-    @property
-    def centre_px(self) -> tuple[float, float]:
-        """Principal point (cx, cy); the image centre (width−1)/2, (height−1)/2 unless given."""
-        cx = (self.width - 1) / 2.0 if self.cx is None else float(self.cx)
-        cy = (self.height - 1) / 2.0 if self.cy is None else float(self.cy)
-        return cx, cy
-
-    @property
-    def focal_px(self) -> tuple[float, float]:
-        """(fx, fy); fx defaults to the image width (a 53° horizontal field of view), fy to fx."""
-        fx = float(self.width) if self.fx is None else float(self.fx)
-        fy = fx if self.fy is None else float(self.fy)
-        return fx, fy
-
-    @property
-    def px_per_tile_v(self) -> float:
-        """Scale along v: equal to px_per_tile unless fx and fy differ (non-square pixels)."""
-        if self.fx is not None and self.fy is not None:
-            return self.px_per_tile * self.fy / self.fx
-        return self.px_per_tile
-
-    @property
-    def is_pinhole_affine(self) -> bool:
-        """True when pixel → robot is affine (no lens distortion): the fast paths use it."""
-        return self.dist is None or not any(self.dist)
-
-    # ----------------------------------------------------------------------------------------------
-    def _dist5(self) -> tuple[float, float, float, float, float]:
-        d = tuple(self.dist or ()) + (0.0,) * 5
-        return d[0], d[1], d[2], d[3], d[4]
-
-    def distort_px(self, u_ideal: np.ndarray, v_ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ideal pinhole pixel → distorted (recorded) pixel, OpenCV's forward model (closed form)."""
-        u_ideal = np.asarray(u_ideal, dtype=np.float64)
-        v_ideal = np.asarray(v_ideal, dtype=np.float64)
-        if self.is_pinhole_affine:
-            return u_ideal, v_ideal
-        k1, k2, p1, p2, k3 = self._dist5()
-        (fx, fy), (cx, cy) = self.focal_px, self.centre_px
-        x = (u_ideal - cx) / fx
-        y = (v_ideal - cy) / fy
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return cx + fx * xd, cy + fy * yd
-
-    def undistort_px(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted (recorded) pixel → ideal pinhole pixel (OpenCV's iterative inverse)."""
-        u = np.asarray(u, dtype=np.float64)
-        v = np.asarray(v, dtype=np.float64)
-        if self.is_pinhole_affine:
-            return u, v
-        k1, k2, p1, p2, k3 = self._dist5()
-        (fx, fy), (cx, cy) = self.focal_px, self.centre_px
-        xd = (u - cx) / fx
-        yd = (v - cy) / fy
-        x, y = xd.copy(), yd.copy()
-        # Fixed-point iteration (what OpenCV's undistortPoints does), run to convergence.
-        for _ in range(60):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            x_new = (xd - dx) / radial
-            y_new = (yd - dy) / radial
-            done = max(
-                float(np.max(np.abs(x_new - x), initial=0.0)), float(np.max(np.abs(y_new - y), initial=0.0))
-            )
-            x, y = x_new, y_new
-            if done < 1e-12:
-                break
-        return cx + fx * x, cy + fy * y
-
-    def ideal_px_to_camera(self, u_ideal: np.ndarray, v_ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ideal pixel → camera-frame floor point c (tile units): c1 forward (image up), c2 left."""
-        cx, cy = self.centre_px
-        return (cy - np.asarray(v_ideal)) / self.px_per_tile_v, (cx - np.asarray(u_ideal)) / self.px_per_tile
-
-    def camera_to_robot(self, c1: np.ndarray, c2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Camera-frame floor point → robot frame R: a = mount_offset + Rot(mount_yaw)·c."""
-        cs, sn = math.cos(self.mount_yaw_rad), math.sin(self.mount_yaw_rad)
-        o1, o2 = self.mount_offset_tiles
-        return o1 + cs * np.asarray(c1) - sn * np.asarray(c2), o2 + sn * np.asarray(c1) + cs * np.asarray(c2)
-
-    def pixel_to_robot(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Recorded pixel (u right, v down) → the point a of R it sees, in tile units."""
-        ui, vi = self.undistort_px(u, v)
-        return self.camera_to_robot(*self.ideal_px_to_camera(ui, vi))
-
-    def camera_affine(self) -> np.ndarray:
-        """2×3 matrix C with c = C·(u', v', 1): the ideal-pixel → camera-frame map (tile units)."""
-        cx, cy = self.centre_px
-        s, sv = self.px_per_tile, self.px_per_tile_v
-        return np.array([[0.0, -1.0 / sv, cy / sv], [-1.0 / s, 0.0, cx / s]])
 
 
 # ==================================================================================================
@@ -336,7 +198,9 @@ class TileObserver:
         """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read."""
         img = _check_image(gray, self.camera)
         if self.method == "hough":
-            return _hough_observe(self, img)
+            from tileloc.reference_vision import hough_observe  # the baseline, beside the others
+
+            return hough_observe(self, img)
         return self._observe_primary(img)
 
     def _working(self, img: np.ndarray) -> np.ndarray:
@@ -591,7 +455,7 @@ class TileObserver:
 
         The standard errors come from the fit's own residuals (robust scale), so they grow with
         noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
-        frames of the robustness set (render.sample_case, seeds 10 and 11): no violations at
+        frames of the robustness set (robustness.sample_case, seeds 10 and 11): no violations at
         K = 8 with floors of 0.2 px and 0.03°, 2 at K = 6 (0.04 %). What the fit cannot see
         (strong vignetting, tilt beyond the perspective model) is what the floor and K cover.
         Recalibrated with the sim's cameras (sim/scenarios seed, default at 120 and 160 px per
@@ -683,93 +547,6 @@ def _band_of(edges: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """The band (between consecutive `edges`) each index lies in, as int64."""
     band = np.searchsorted(edges, idx, side="right") - 1
     return np.clip(band, 0, edges.size - 2).astype(np.int64)
-
-
-def _wrap_half_arr(v: np.ndarray) -> np.ndarray:
-    return (v + 0.5) % 1.0 - 0.5
-
-
-# ==================================================================================================
-# The baseline: the original pipeline with its defects fixed
-# ==================================================================================================
-_HOUGH_K = 8.0  # bound = K · standard error of the circular means + floor (as the primary)
-_HOUGH_FLOOR_PX = 0.5
-_HOUGH_FLOOR_DEG = 0.1
-
-
-def _hough_observe(observer: TileObserver, img: np.ndarray) -> Observation | None:
-    """Grey → Laplacian → Canny → close + dilate → HoughLinesP → 4α orientation → bags → offsets.
-
-    Fixes over the seed report: offsets are signed (side of the principal point along the line
-    family's normal) and averaged as phases on the circle (a median of fractional offsets near 0
-    and 1 gives ½); both Canny edges of a grout line enter the circular mean, which is their centre.
-    """
-    cam = observer.camera
-    s = cam.px_per_tile
-    blur = cv2.GaussianBlur(img, (5, 5), 0)
-    lap = cv2.convertScaleAbs(cv2.Laplacian(blur, cv2.CV_16S, ksize=3))
-    edges = cv2.Canny(lap, 40, 120)
-    kernel = np.ones((3, 3), np.uint8)
-    edges = cv2.dilate(cv2.morphologyEx(edges, cv2.MORPH_CLOSE, kernel), kernel)
-    lines = cv2.HoughLinesP(edges, 1, math.pi / 180, threshold=80, minLineLength=int(0.5 * s), maxLineGap=6)
-    if lines is None or len(lines) < 4:
-        return None
-    seg = np.asarray(lines).reshape(-1, 4).astype(np.float64)
-    # Endpoints into the camera frame (tile units): lens and intrinsics handled exactly.
-    u = np.concatenate([seg[:, 0], seg[:, 2]])
-    v = np.concatenate([seg[:, 1], seg[:, 3]])
-    c1, c2 = cam.ideal_px_to_camera(*cam.undistort_px(u, v))
-    n = seg.shape[0]
-    d1 = c1[n:] - c1[:n]
-    d2 = c2[n:] - c2[:n]
-    length = np.hypot(d1, d2)
-    # A line of family 1 runs along Rot(−Y3)·(0, 1) in the camera frame (it keeps w1 constant):
-    # its direction angle atan2(d2, d1) ≡ π/2 − Y3 (mod π/2). Orientation: circular mean of 4α.
-    alpha = np.arctan2(d2, d1)
-    z = np.sum(length * np.exp(4j * alpha))
-    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
-    dev = np.angle(np.exp(4j * (alpha - (math.pi / 2 - y3)))) / 4.0
-    keep = np.abs(dev) < math.radians(4.0)  # orientation filtering, as the report
-    if keep.sum() < 4:
-        return None
-    z = np.sum(length[keep] * np.exp(4j * alpha[keep]))
-    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
-    ct, st = math.cos(y3), math.sin(y3)
-    mid1 = 0.5 * (c1[:n] + c1[n:])
-    mid2 = 0.5 * (c2[:n] + c2[n:])
-    r1 = ct * mid1 - st * mid2  # (Rot(Y3)·c)_1: w1 = Y1 + r1
-    r2 = st * mid1 + ct * mid2
-    # Bags: family 1 lines have constant r1 (direction along r2), family 2 the converse.
-    along2 = np.abs(st * d1 + ct * d2) > np.abs(ct * d1 - st * d2)
-    fam1 = keep & along2
-    fam2 = keep & ~along2
-    if fam1.sum() < 2 or fam2.sum() < 2:
-        return None
-    y1, se1 = _circular_offset(-r1[fam1], length[fam1])
-    y2, se2 = _circular_offset(-r2[fam2], length[fam2])
-    se3 = float(np.sqrt(np.sum(length[keep] * dev[keep] ** 2) / np.sum(length[keep])) / math.sqrt(keep.sum()))
-    floor = _HOUGH_FLOOR_PX / s
-    bound = (_HOUGH_K * se1 + floor, _HOUGH_K * se2 + floor, _HOUGH_K * se3 + math.radians(_HOUGH_FLOOR_DEG))
-    quality = {
-        "lines": float(n),
-        "lines_used": float(keep.sum()),
-        "se1_tiles": se1,
-        "se2_tiles": se2,
-        "se3_rad": se3,
-        "bound_px": max(bound[0], bound[1]) * s,
-    }
-    if max(bound[0], bound[1]) > _MAX_BOUND_TILES * 2 or bound[2] > math.radians(_MAX_BOUND_DEG * 2):
-        return None
-    return observer._to_robot((y1, y2, y3), bound, quality)
-
-
-def _circular_offset(offsets_tiles: np.ndarray, weights: np.ndarray) -> tuple[float, float]:
-    """Weighted circular mean of offsets (period 1 tile) and its standard error (tiles)."""
-    z = np.sum(weights * np.exp(2j * np.pi * offsets_tiles)) / np.sum(weights)
-    mean = math.atan2(z.imag, z.real) / (2 * math.pi)
-    resid = _wrap_half_arr(offsets_tiles - mean)
-    sd = math.sqrt(float(np.sum(weights * resid**2) / np.sum(weights)))
-    return wrap_half(mean), sd / math.sqrt(len(offsets_tiles))
 
 
 # ==================================================================================================

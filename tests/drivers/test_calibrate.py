@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
+from tileloc.camera import CameraModel
 from tileloc.render import Effects, FloorModel, render
 from tileloc.runtime.cli import main
-from tileloc.vision import CameraModel
 
 
 def _write_frames(tmp_path: Path, px_per_tile: float, n: int = 3) -> list[str]:

@@ -8,17 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tileloc.render import (
-    DEFAULT_CAMERA,
-    ROBUSTNESS_CONDITIONS,
-    Effects,
-    FloorModel,
-    FloorRenderer,
-    build_texture,
-    render,
-    sample_case,
-)
-from tileloc.vision import CameraModel
+from tileloc.camera import CameraModel
+from tileloc.render import Effects, FloorModel, FloorRenderer, build_texture, render
+from tileloc.robustness import DEFAULT_CAMERA, ROBUSTNESS_CONDITIONS, sample_case
 
 CAM = CameraModel(width=160, height=120, px_per_tile=40.0)
 FLOOR = FloorModel(grout_width_tiles=0.1, tile_shade_sigma=0.0)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from tileloc.geometry import canonicalize
-from tileloc.render import ROBUSTNESS_CONDITIONS, Effects, FloorModel, render, sample_case
+from tileloc.render import Effects, FloorModel, render
+from tileloc.robustness import ROBUSTNESS_CONDITIONS, sample_case
 from tileloc.vision import CameraModel, Observation, TileObserver, component_errors, estimate_px_per_tile
 
 CAM = CameraModel(width=640, height=480, px_per_tile=103.0)

@@ -1,6 +1,6 @@
 """Vision on the simulator's cameras: few tiles in view, and the harsh scenario's mix of effects.
 
-The robustness set (render.sample_case) is 640×480 at 103 px per tile with one effect at a time;
+The robustness set (robustness.sample_case) is 640×480 at 103 px per tile with one effect at a time;
 the simulator's scenarios are not, and the vision failed on them while passing its own set:
 - sim/scenarios/seed.yaml (256×384 at 103 px/tile, ~2.5×3.7 tiles) and 640×480 at 160 px/tile
   (~4×3 tiles): the fold blocks (4×4 of the rotated frame, each a whole period) did not fit, so
