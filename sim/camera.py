@@ -11,32 +11,29 @@ from dataclasses import replace
 
 import numpy as np
 
+from tileloc.floor import FloorSpec
 from tileloc.render import Effects, FloorModel, FloorRenderer, renderer_for
 from tileloc.runtime.config import Config
 from tileloc.runtime.models import camera_model  # the same camera the localizer assumes
 
-# Marble vein amplitude (grey levels) of tiles.texture; "speckle" is fine dirt instead.
-_MARBLE = {"plain": 0.0, "marble": 12.0, "speckle": 0.0}
+
+def floor_spec(config: Config) -> FloorSpec:
+    """The floor the sim lays, from tiles.* (the world's own keys, when there are any, go here)."""
+    t = config.tiles
+    if not 0.0 < t.grout_m / t.size_m < 0.5:
+        raise ValueError(f"tiles.grout_m={t.grout_m} must be in (0, tiles.size_m/2) for the sim floor")
+    return FloorSpec(
+        size_m=t.size_m,
+        grout_m=t.grout_m,
+        grout_dark=t.grout_dark,
+        texture=t.texture,
+        stains=t.stains,
+        seed=config.sim.seed,
+    )
 
 
 def floor_model(config: Config) -> FloorModel:
-    t = config.tiles
-    grout_tiles = t.grout_m / t.size_m
-    if not 0.0 < grout_tiles < 0.5:
-        raise ValueError(f"tiles.grout_m={t.grout_m} must be in (0, tiles.size_m/2) for the sim floor")
-    levels = (
-        {"tile_level": 175.0, "grout_level": 75.0}
-        if t.grout_dark
-        else {"tile_level": 120.0, "grout_level": 215.0}
-    )
-    return FloorModel(
-        grout_width_tiles=grout_tiles,
-        marble_amplitude=_MARBLE[t.texture],
-        stains_per_tile=t.stains,
-        dirt_per_tile=(2.0 if t.texture == "speckle" else 0.0) + 3.0 * t.stains,
-        seed=config.sim.seed,
-        **levels,
-    )
+    return floor_spec(config).model()
 
 
 def base_effects(config: Config) -> Effects:

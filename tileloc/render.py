@@ -15,10 +15,11 @@ API::
   image rendered with camera C and observed with the same C has y ~ pose exactly.
 - `FloorModel` (frozen, hashable): grout width (tile units; `FloorModel.with_grout_px` converts from
   pixels), grout and tile grey levels (dark or light grout), marble texture, stains and dirt, and the
-  seed of the floor itself. The floor texture is an atlas of `atlas_tiles`² different tiles repeated
+  seed of the floor itself; a laid floor's imperfections (per-line offsets and widths, a coarse
+  texel grid: `tileloc.floor.FloorSpec` makes them from metres and a seed). The floor texture is an atlas of `atlas_tiles`² different tiles repeated
   periodically (so no tile repeats inside one frame); it is built once per (floor, scale) and cached.
 - `Effects` (frozen): what the optics, light and sensor add, per frame: lighting gradient, vignetting,
-  a shadow over part of the frame, camera tilt (perspective: the camera rotates about the floor
+  a specular spot, a shadow over part of the frame, camera tilt (perspective: the camera rotates about the floor
   point seen by the principal point, so tilt adds keystone, not an offset), Gaussian blur, motion
   blur along the direction of travel, exposure gain (saturating), Gaussian noise, JPEG artefacts.
   Order, as in a real camera: radiance (texture × light × shadow) → optics (tilt, lens, blur, motion)
@@ -68,12 +69,46 @@ class FloorModel:
     dirt_per_tile: float = 0.0  # small dark specks
     atlas_tiles: int = 8
     seed: int = 0
+    # A laid floor (tileloc.floor.FloorSpec makes these): per atlas line k and axis (0: the lines
+    # of constant w1, 1: of constant w2), the line's offset from the ideal lattice line w = k and
+    # its full width, in tiles; empty: every line on the lattice, `grout_width_tiles` wide. The
+    # imperfections repeat with the atlas (every `atlas_tiles` tiles).
+    line_offsets_tiles: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+    line_widths_tiles: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+    # The floor texture's own pixel (tiles; 0: none): grout is drawn on that coarse grid, each
+    # texel wholly grout or tile, as a textured plane in a robot simulator is (rounded so that
+    # the atlas holds a whole number of texels).
+    texel_tiles: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 < self.grout_width_tiles < 0.5):
             raise ValueError(f"grout_width_tiles must be in (0, 0.5), got {self.grout_width_tiles}")
         if self.atlas_tiles < 1:
             raise ValueError("atlas_tiles must be >= 1")
+        for name in ("line_offsets_tiles", "line_widths_tiles"):
+            per_axis = getattr(self, name)
+            if len(per_axis) != 2 or any(len(a) not in (0, self.atlas_tiles) for a in per_axis):
+                raise ValueError(f"{name} must hold two tuples of 0 or atlas_tiles={self.atlas_tiles} values")
+            object.__setattr__(self, name, tuple(tuple(float(v) for v in a) for a in per_axis))
+        for axis in (0, 1):
+            off, wid = self._lines(axis)
+            bad_width = any(not (0.0 < w_ < 0.5) for w_ in wid)
+            if bad_width or any(abs(o) + w_ / 2 >= 0.5 for o, w_ in zip(off, wid, strict=True)):
+                raise ValueError("each grout line: width in (0, 0.5) tiles, within half a tile of its lattice line")
+        if not (0.0 <= self.texel_tiles < 0.5):
+            raise ValueError(f"texel_tiles must be in [0, 0.5), got {self.texel_tiles}")
+
+    @property
+    def is_lattice(self) -> bool:
+        """True for the ideal floor: every line on the lattice, one width, no texel grid."""
+        return not (any(self.line_offsets_tiles) or any(self.line_widths_tiles) or self.texel_tiles)
+
+    def _lines(self, axis: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(offsets, widths) of the atlas lines of one axis, defaults filled in."""
+        n = self.atlas_tiles
+        off = self.line_offsets_tiles[axis] or (0.0,) * n
+        wid = self.line_widths_tiles[axis] or (self.grout_width_tiles,) * n
+        return off, wid
 
     @classmethod
     def with_grout_px(cls, grout_width_px: float, px_per_tile: float, **kwargs: object) -> FloorModel:
@@ -90,6 +125,13 @@ class Effects:
     gradient: float = 0.0  # relative brightness change from one side of the frame to the other
     gradient_angle_rad: float = 0.0  # direction of increasing brightness in the image (u right, v down)
     vignetting: float = 0.0  # relative darkening at the corners (cos⁴-like, quadratic in radius)
+    # A lamp's specular reflection: a Gaussian spot of extra brightness (relative, at its peak)
+    # fixed in the image (the light rides with the robot), centred this far from the principal
+    # point; bright enough, it saturates the grout away under it.
+    specular: float = 0.0
+    specular_radius_px: float = 60.0  # the spot's Gaussian σ
+    specular_du_px: float = 0.0
+    specular_dv_px: float = 0.0
     shadow_fraction: float = 0.0  # part of the frame covered by a shadow, 0–1
     shadow_level: float = 0.35  # brightness factor inside the shadow
     shadow_angle_rad: float = 0.0  # the shadow comes in from this image direction
@@ -141,6 +183,47 @@ def _blobs(
         img[np.ix_(iv % n, iu % n)] += blob
 
 
+def _line_cover(floor: FloorModel, axis: int, p: int) -> np.ndarray:
+    """Grout coverage (0–1) of each atlas texel along one axis: the lines of a laid floor.
+
+    Each line k is a box [k + e_k − w_k/2, k + e_k + w_k/2] (tiles), periodic over the atlas.
+    Without a texel grid a texel's coverage is its exact overlap with the boxes (anti-aliased).
+    With one, each coarse texel is grout when its centre lies in a box, and an atlas texel's
+    coverage is its overlap with the grout texels: lines snap to the coarse grid, so a line's
+    centre moves by up to half a texel and its width takes whole texels.
+    """
+    n_tiles = floor.atlas_tiles
+    n = n_tiles * p
+    off, wid = floor._lines(axis)
+    centres = (np.arange(n_tiles) + np.asarray(off)) * p
+    halves = np.asarray(wid) * p / 2.0
+
+    def in_lines(x: np.ndarray) -> np.ndarray:
+        """Overlap of [x − ½, x + ½] (texels) with the boxes when `halves` are box half-widths."""
+        dd = (x[:, None] - centres[None, :] + n / 2.0) % n - n / 2.0
+        ov = np.clip(np.minimum(dd + 0.5, halves) - np.maximum(dd - 0.5, -halves), 0.0, 1.0)
+        return np.clip(ov.sum(axis=1), 0.0, 1.0)
+
+    idx = np.arange(n, dtype=np.float64)
+    if not floor.texel_tiles:
+        return in_lines(idx)
+    n_tex = max(1, round(n / (floor.texel_tiles * p)))
+    t = n / n_tex  # coarse texel, in atlas texels
+    centres_c = (np.arange(n_tex) + 0.5) * t
+    dd = (centres_c[:, None] - centres[None, :] + n / 2.0) % n - n / 2.0
+    grout_c = (np.abs(dd) <= halves[None, :]).any(axis=1).astype(np.float64)
+    # Grout length in [0, x) (periodic): coarse cumulative sum, linear within a coarse texel.
+    cum = np.concatenate(([0.0], np.cumsum(grout_c) * t))
+
+    def grout_before(x: np.ndarray) -> np.ndarray:
+        wraps = np.floor(x / n)
+        xr = x - wraps * n
+        j = np.minimum((xr // t).astype(int), n_tex - 1)
+        return wraps * cum[-1] + cum[j] + grout_c[j] * (xr - j * t)
+
+    return np.clip(grout_before(idx + 0.5) - grout_before(idx - 0.5), 0.0, 1.0)
+
+
 def build_texture(floor: FloorModel, texels_per_tile: int) -> np.ndarray:
     """The floor atlas: `atlas_tiles`·texels_per_tile square, uint8, periodic.
 
@@ -152,11 +235,15 @@ def build_texture(floor: FloorModel, texels_per_tile: int) -> np.ndarray:
     n_tiles = floor.atlas_tiles
     n = n_tiles * p
     idx = np.arange(n, dtype=np.float64)
-    # Distance (texels) of each texel centre to the nearest grout-line centre.
-    d = np.abs((idx + p / 2.0) % p - p / 2.0)
-    h = floor.grout_width_tiles * p / 2.0
-    cover = np.clip(np.minimum(d + 0.5, h) - np.maximum(d - 0.5, -h), 0.0, 1.0)
-    grout = 1.0 - (1.0 - cover[None, :]) * (1.0 - cover[:, None])  # rows: w2 lines, cols: w1 lines
+    if floor.is_lattice:
+        # Distance (texels) of each texel centre to the nearest grout-line centre.
+        d = np.abs((idx + p / 2.0) % p - p / 2.0)
+        h = floor.grout_width_tiles * p / 2.0
+        cover = np.clip(np.minimum(d + 0.5, h) - np.maximum(d - 0.5, -h), 0.0, 1.0)
+        cover1 = cover2 = cover
+    else:
+        cover1, cover2 = (_line_cover(floor, axis, p) for axis in (0, 1))
+    grout = 1.0 - (1.0 - cover1[None, :]) * (1.0 - cover2[:, None])  # rows: w2 lines, cols: w1 lines
 
     tile = np.full((n, n), floor.tile_level, dtype=np.float64)
     shades = rng.normal(0.0, floor.tile_shade_sigma, size=(n_tiles, n_tiles))
@@ -386,7 +473,7 @@ class FloorRenderer:
 
     def _light(self, fx: Effects) -> np.ndarray | None:
         """Lighting gradient × vignetting × shadow, as one float32 gain image (None if all off)."""
-        if not (fx.gradient or fx.vignetting or fx.shadow_fraction):
+        if not (fx.gradient or fx.vignetting or fx.shadow_fraction or fx.specular):
             return None
         # Cached: the simulator's lighting is the same every frame (a robustness set's is not).
         key = (
@@ -397,6 +484,10 @@ class FloorRenderer:
             fx.shadow_level,
             fx.shadow_angle_rad,
             fx.shadow_edge_px,
+            fx.specular,
+            fx.specular_radius_px,
+            fx.specular_du_px,
+            fx.specular_dv_px,
         )
         cached = self._gains.get(key)
         if cached is None:
@@ -419,6 +510,10 @@ class FloorRenderer:
             if self._r2 is None:
                 self._r2 = (self._du**2 + self._dv**2) / np.float32(half_diag**2)
             gain = gain * (1.0 - np.float32(fx.vignetting) * self._r2)
+        if fx.specular:
+            r2 = (self._du - np.float32(fx.specular_du_px)) ** 2 + (self._dv - np.float32(fx.specular_dv_px)) ** 2
+            sigma2 = np.float32(2.0 * max(fx.specular_radius_px, 1.0) ** 2)
+            gain = gain + np.float32(fx.specular) * np.exp(-r2 / sigma2)
         if fx.shadow_fraction > 0:
             # A straight soft-edged shadow entering from direction `shadow_angle_rad`.
             cu, su = math.cos(fx.shadow_angle_rad), math.sin(fx.shadow_angle_rad)
