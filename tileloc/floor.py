@@ -15,7 +15,7 @@ Fields (all lengths in metres, on the floor):
 - `texture`: "plain" | "marble" | "speckle"; `stains`: stains per tile (soft blobs, dirt);
 - `seed`: the floor itself (texture and every imperfection): same seed, same floor;
 - `line_offset_m`: each grout line displaced off its lattice line by U(−a, a), per line and axis;
-- `grout_var`: relative per-line grout width variation, width·(1 + U(−v, v));
+- `grout_width_var`: relative per-line grout width variation, width·(1 + U(−v, v));
 - `major_every`, `major_grout_m`: every N-th line (N > 0) is a major line this wide (0: none);
 - `shifted_line_m`: line 0 of the first axis displaced by this on top of the random offsets (a
   row laid off: the fault scenarios' "a line 5 mm off");
@@ -62,7 +62,7 @@ class FloorSpec:
     stains: float = 0.0
     seed: int = 0
     line_offset_m: float = 0.0
-    grout_var: float = 0.0
+    grout_width_var: float = 0.0
     major_every: int = 0
     major_grout_m: float = 0.0
     shifted_line_m: float = 0.0
@@ -84,8 +84,8 @@ class FloorSpec:
         for name in ("stains", "line_offset_m", "major_grout_m", "texel_m", "vignetting", "gradient"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.grout_var < 1.0:
-            raise ValueError(f"grout_var must be in [0, 1), got {self.grout_var}")
+        if not 0.0 <= self.grout_width_var < 1.0:
+            raise ValueError(f"grout_width_var must be in [0, 1), got {self.grout_width_var}")
         if self.major_every < 0:
             raise ValueError(f"major_every must be >= 0, got {self.major_every}")
         if self.major_every and not self.major_grout_m:
@@ -113,7 +113,7 @@ class FloorSpec:
         n = self.atlas_tiles
         widths = []
         for _ in (0, 1):
-            w = self.grout_m * (1.0 + rng.uniform(-self.grout_var, self.grout_var, n))
+            w = self.grout_m * (1.0 + rng.uniform(-self.grout_width_var, self.grout_width_var, n))
             if self.major_every:
                 w[:: self.major_every] = self.major_grout_m
             widths.append(w)
@@ -129,7 +129,7 @@ class FloorSpec:
     def model(self) -> FloorModel:
         """The renderer's floor, in tile units of this floor's period `size_m`."""
         levels = _LEVELS_DARK if self.grout_dark else _LEVELS_LIGHT
-        imperfect = bool(self.line_offset_m or self.grout_var or self.major_every or self.shifted_line_m)
+        imperfect = bool(self.line_offset_m or self.grout_width_var or self.major_every or self.shifted_line_m)
         extra: dict[str, object] = {}
         if imperfect:
             s = self.size_m

@@ -77,7 +77,7 @@ def hough_observe(observer: TileObserver, img: np.ndarray) -> Observation | None
     se3 = float(np.sqrt(np.sum(length[keep] * dev[keep] ** 2) / np.sum(length[keep])) / math.sqrt(keep.sum()))
     floor = _HOUGH_FLOOR_PX / s
     bound = (_HOUGH_K * se1 + floor, _HOUGH_K * se2 + floor, _HOUGH_K * se3 + math.radians(_HOUGH_FLOOR_DEG))
-    quality = {
+    quality: dict[str, float | bool | str] = {
         "lines": float(n),
         "lines_used": float(keep.sum()),
         "se1_tiles": se1,

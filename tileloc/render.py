@@ -224,6 +224,29 @@ def _line_cover(floor: FloorModel, axis: int, p: int) -> np.ndarray:
     return np.clip(grout_before(idx + 0.5) - grout_before(idx - 0.5), 0.0, 1.0)
 
 
+def line_offsets_drawn(floor: FloorModel, axis: int) -> np.ndarray:
+    """Per atlas line of one axis, where its centre is drawn off the lattice line (tiles).
+
+    The offsets the floor was given, moved by the texel grid's snapping when it has one (the
+    centre of the run of grout texels of each line, as `_line_cover` draws them): the truth a test
+    compares the vision's lattice residuals with.
+    """
+    off, wid = floor._lines(axis)
+    if not floor.texel_tiles:
+        return np.asarray(off, dtype=np.float64)
+    n_tiles = floor.atlas_tiles
+    n_tex = max(1, round(n_tiles / floor.texel_tiles))
+    t = n_tiles / n_tex  # the texel, tiles
+    centres_c = (np.arange(n_tex) + 0.5) * t
+    out = np.empty(n_tiles)
+    for k in range(n_tiles):
+        d = (centres_c - (k + off[k]) + n_tiles / 2.0) % n_tiles - n_tiles / 2.0
+        inside = np.abs(d) <= wid[k] / 2.0
+        # A line narrower than a texel may miss every texel centre: it is not drawn at all.
+        out[k] = float(np.mean(d[inside])) + off[k] if inside.any() else 0.0
+    return out
+
+
 def build_texture(floor: FloorModel, texels_per_tile: int) -> np.ndarray:
     """The floor atlas: `atlas_tiles`·texels_per_tile square, uint8, periodic.
 

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tileloc.camera import CameraModel
-from tileloc.render import Effects, FloorModel, Pose
+from tileloc.floor import FloorSpec
+from tileloc.render import Effects, FloorModel, Pose, line_offsets_drawn
 
-ROBUSTNESS_CONDITIONS: tuple[str, ...] = (
+IDEAL_CONDITIONS: tuple[str, ...] = (
     "clean",
     "noise",
     "blur",
@@ -35,6 +36,26 @@ ROBUSTNESS_CONDITIONS: tuple[str, ...] = (
     "motion_blur",
     "combined",
 )
+# The world is not the model (tile-math.md, "When the world is not the model"): inside the default
+# tolerances the bound must hold; outside them the frame must be flagged or still hold.
+WORLD_CONDITIONS: tuple[str, ...] = (
+    "laid_floor",  # per-line offsets within the line tolerance, grout widths varying, major lines
+    "uneven_light",  # vignetting, a gradient and a lamp's specular spot
+    "scale_in",  # the camera's true scale up to 4.5 % off the configured one
+    "scale_out",  # 7 to 15 % off: outside camera.scale_tol
+    "line_off",  # one grout line 3 to 6 mm off the lattice: outside tiles.line_tol_m
+    "texel_floor",  # a robot simulator's textured floor: 4-px texels, two widths, 256×384, 3 % scale
+)
+ROBUSTNESS_CONDITIONS: tuple[str, ...] = IDEAL_CONDITIONS + WORLD_CONDITIONS
+
+# The model's default tolerances (runtime config tiles.*, camera.*), in the set's tile units: a
+# tile of _SIZE_M, known to ±_SIZE_TOL_M, lines within _LINE_TOL_M of the lattice. A frame whose
+# world is outside them may be flagged (quality["mismatch"]); one inside must not be.
+_SIZE_M = 0.166
+_SIZE_TOL_M = 0.0001
+_LINE_TOL_M = 0.0005
+DEFAULT_LINE_TOL_TILES = _LINE_TOL_M / (_SIZE_M - _SIZE_TOL_M)
+DEFAULT_SCALE_TOL = 0.05
 
 DEFAULT_CAMERA = CameraModel(width=640, height=480, px_per_tile=103.0)
 _DISTORTED = dict(fx=560.0, fy=560.0, dist=(-0.12, 0.03, 0.0, 0.0, 0.0))
@@ -51,6 +72,37 @@ class Case:
     render_camera: CameraModel
     model_camera: CameraModel
     extras: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def scale_ratio(self) -> float:
+        """The true camera's scale over the scale the observer is told."""
+        return self.render_camera.px_per_tile / self.model_camera.px_per_tile
+
+    def line_offset_tiles(self) -> float:
+        """How far the grout lines the frame sees are drawn off the lattice (tiles, the largest)."""
+        if self.floor.is_lattice:
+            return 0.0
+        cam = self.render_camera
+        u = np.array([0.0, cam.width - 1.0, 0.0, cam.width - 1.0])
+        v = np.array([0.0, 0.0, cam.height - 1.0, cam.height - 1.0])
+        a1, a2 = cam.pixel_to_robot(u, v)
+        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+        w = (self.pose[0] + c * a1 - s * a2, self.pose[1] + s * a1 + c * a2)
+        worst = 0.0
+        for axis in (0, 1):
+            offsets = line_offsets_drawn(self.floor, axis)
+            n = offsets.size
+            for k in range(math.floor(w[axis].min()) - 1, math.ceil(w[axis].max()) + 2):
+                e = float(offsets[k % n])
+                if w[axis].min() <= k + e <= w[axis].max():
+                    worst = max(worst, abs(e))
+        return worst
+
+    def outside_tolerances(
+        self, line_tol_tiles: float = DEFAULT_LINE_TOL_TILES, scale_tol: float = DEFAULT_SCALE_TOL
+    ) -> bool:
+        """True when the world of this frame is outside the model's tolerances (a mismatch)."""
+        return abs(self.scale_ratio - 1.0) > scale_tol or self.line_offset_tiles() > line_tol_tiles
 
 
 def _floor(
@@ -153,4 +205,105 @@ def sample_case(condition: str, rng: np.random.Generator, camera: CameraModel = 
             motion_blur_px=float(rng.uniform(0.0, 4.0)),
             jpeg_quality=int(rng.choice([40, 60, 90])),
         )
+    elif condition in _WORLD_CONDITIONS:
+        floor, fx, render_cam, model_cam = _WORLD_CONDITIONS[condition](rng, camera, fx, ang)
     return Case(condition, pose, floor, fx, render_cam, model_cam)
+
+
+_World = tuple[FloorModel, Effects, CameraModel, CameraModel]
+
+
+def _laid_floor(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    """Lines up to 0.5–1× the line tolerance off, widths ±30 %, a major line every 4 tiles."""
+    s = camera.px_per_tile
+    grout_m = float(rng.choice([3.0, 5.0, 8.0])) / s * _SIZE_M
+    spec = FloorSpec(
+        size_m=_SIZE_M,
+        grout_m=grout_m,
+        texture=str(rng.choice(["plain", "marble"])),  # type: ignore[arg-type]
+        seed=int(rng.integers(0, 3)),
+        line_offset_m=float(rng.choice([0.5, 1.0])) * _LINE_TOL_M,
+        grout_width_var=0.3,
+        major_every=4,
+        major_grout_m=2.0 * grout_m,
+    )
+    return spec.model(), fx, camera, camera
+
+
+def _uneven_light(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    fx = replace(
+        fx,
+        vignetting=float(rng.uniform(0.2, 0.5)),
+        gradient=float(rng.uniform(0.2, 0.5)),
+        gradient_angle_rad=ang,
+        specular=float(rng.uniform(0.3, 1.5)),
+        specular_radius_px=float(rng.uniform(30.0, 120.0)),
+        specular_du_px=float(rng.uniform(-0.4, 0.4)) * camera.width,
+        specular_dv_px=float(rng.uniform(-0.4, 0.4)) * camera.height,
+    )
+    return _floor(rng, camera.px_per_tile), fx, camera, camera
+
+
+def _scaled(camera: CameraModel, ratio: float) -> CameraModel:
+    return replace(camera, px_per_tile=camera.px_per_tile * ratio)
+
+
+def _scale_in(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    ratio = 1.0 + float(rng.choice([-0.045, -0.03, -0.015, 0.015, 0.03, 0.045]))
+    return _floor(rng, camera.px_per_tile), fx, _scaled(camera, ratio), camera
+
+
+def _scale_out(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    ratio = 1.0 + float(rng.choice([-0.15, -0.1, -0.07, 0.07, 0.1, 0.15]))
+    return _floor(rng, camera.px_per_tile), fx, _scaled(camera, ratio), camera
+
+
+def _line_off(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    s = camera.px_per_tile
+    spec = FloorSpec(
+        size_m=_SIZE_M,
+        grout_m=float(rng.choice([3.0, 5.0, 8.0])) / s * _SIZE_M,
+        texture="plain",
+        seed=int(rng.integers(0, 3)),
+        shifted_line_m=float(rng.choice([-0.006, -0.003, 0.003, 0.006])),
+    )
+    return spec.model(), fx, camera, camera
+
+
+# The report's simulated floor: its frames are 256 wide and 384 high at a nominal 103 px per tile,
+# the floor's true period 99.8 px (25 texture pixels of ~4 px a tile, so the texture's grid is
+# aligned with the lattice); lines of two widths (2 and 4 texels: centred on the lattice) and one
+# line 3 texels wide, which a texture of whole texels cannot centre: ~2 px off the lattice.
+TEXEL_MODEL_CAMERA = CameraModel(width=256, height=384, px_per_tile=103.0)
+_TEXEL_TRUE_PX = 99.8
+_TEXELS_PER_TILE = 25
+
+
+def _texel_floor(rng: np.random.Generator, camera: CameraModel, fx: Effects, ang: float) -> _World:
+    n = 9
+    t = 1.0 / _TEXELS_PER_TILE
+    widths = [4.0 * t if k % 3 == 0 else 2.0 * t for k in range(n)]
+    offsets = [0.0] * n
+    odd = int(rng.integers(0, n))
+    widths[odd], offsets[odd] = 2.5 * t, 0.6 * t  # covers 3 texel centres, centred half a texel off
+    floor = FloorModel(
+        grout_width_tiles=2.0 * t,
+        tile_level=165.0,
+        grout_level=60.0,
+        atlas_tiles=n,
+        seed=int(rng.integers(0, 3)),
+        line_offsets_tiles=(tuple(offsets), (0.0,) * n),
+        line_widths_tiles=(tuple(widths), tuple(4.0 * t if k % 3 == 0 else 2.0 * t for k in range(n))),
+        texel_tiles=t,
+    )
+    return floor, fx, _scaled(TEXEL_MODEL_CAMERA, _TEXEL_TRUE_PX / 103.0), TEXEL_MODEL_CAMERA
+
+
+_WORLD_CONDITIONS = {
+    "laid_floor": _laid_floor,
+    "uneven_light": _uneven_light,
+    "scale_in": _scale_in,
+    "scale_out": _scale_out,
+    "line_off": _line_off,
+    "texel_floor": _texel_floor,
+}

@@ -25,7 +25,7 @@ the principal point, hardly bias y, and the fit's residuals give the bound. `est
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -55,7 +55,7 @@ class Observation:
 
     y: Vec3
     bound: Vec3
-    quality: dict[str, float]
+    quality: dict[str, float | bool | str]
 
 
 def component_errors(y_est: Vec3, y_true: Vec3) -> Vec3:
@@ -139,6 +139,19 @@ _MAX_BOUND_DEG = 2.0  # with the heading K of 12 (×1.25 shadowed): what 1° was
 # A heading correction beyond this triggers a second fold at the corrected orientation (the fold
 # smears lines by correction × block length); beyond it again, the frame is unreadable.
 _MAX_HEADING_STEP_RAD = math.radians(0.6)
+# The fold's scale may stray this far (relative) from camera.px_per_tile; beyond it the frame is
+# folded at the limit (a real camera is never that far off: the frame is then flagged anyway).
+_MAX_FOLD_SCALE_DEV = 0.25
+# A scale error beyond this (relative) triggers a second fold at the measured scale: the fold
+# smears a line by the error × a fold band's length, which the phase fit then sees as bias.
+_MAX_FOLD_SCALE_ERROR = 0.004
+_DEFAULT_SCALE_TOL = 0.05  # camera.scale_tol's default
+# Mismatch tests (TileObserver._mismatch): standard errors of the measured scale beyond the
+# tolerance, and the robust residual scales (plus a pixel floor) beyond what the line tolerance
+# allows a grout line's residual.
+_SCALE_K = 8.0
+_LINE_K = 8.0
+_LINE_FLOOR_PX = 0.5
 # Blocks (of ~_BANDS²) with a complete fold below which the frame is unreadable: per line family
 # (each family's own intercept and scale), and in all (the 7-parameter fit and its robust scale).
 # A shadow edge along one family's lines masks a band 1–2 tiles wide that can leave that family
@@ -165,16 +178,39 @@ class TileObserver:
 
     METHODS = ("primary", "hough")
 
-    def __init__(self, camera: CameraModel, method: str = "primary", *, bound_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        camera: CameraModel,
+        method: str = "primary",
+        *,
+        bound_scale: float = 1.0,
+        line_tol_tiles: float = 0.0,
+        scale_tol: float = _DEFAULT_SCALE_TOL,
+    ) -> None:
+        """`line_tol_tiles`: how far a grout line may lie off the lattice, in tiles of the shortest
+        period the model allows (tiles.line_tol_m / (tiles.size_m − tiles.size_tol_m)); it widens
+        every bound and sets how far the lines may stray from the fitted lattice before a frame is
+        a mismatch. `scale_tol`: the relative uncertainty of camera.px_per_tile (camera.scale_tol);
+        a frame measuring its scale outside it is a mismatch."""
         if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be a CameraModel, got {type(camera).__name__}")
         if method not in self.METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(self.METHODS)}")
+        if not (math.isfinite(line_tol_tiles) and 0.0 <= line_tol_tiles < 0.25):
+            raise ValueError(f"line_tol_tiles must be in [0, 0.25), got {line_tol_tiles}")
+        if not (math.isfinite(scale_tol) and 0.0 <= scale_tol < _MAX_FOLD_SCALE_DEV):
+            raise ValueError(f"scale_tol must be in [0, {_MAX_FOLD_SCALE_DEV}), got {scale_tol}")
         self.camera = camera
         self.method = method
         if method == "primary":
             kernels.warm_up()
         self.bound_scale = float(bound_scale)
+        self.line_tol_tiles = float(line_tol_tiles)
+        self.scale_tol = float(scale_tol)
+        # The scale the fold resamples at, relative to camera.px_per_tile: the last frame's
+        # measurement (a camera's height changes slowly), so a camera a few % off its configured
+        # scale folds at its own period and needs no second fold.
+        self._fold_ratio = 1.0
         s = camera.px_per_tile
         self._step = max(1, int(s // _MIN_WORK_PERIOD_PX))
         self._period = max(8, int(round(s / self._step)))
@@ -215,7 +251,7 @@ class TileObserver:
             work = cv2.remap(work, *self._undistort_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return work
 
-    def _to_robot(self, y_cam: Vec3, b_cam: Vec3, quality: dict[str, float]) -> Observation:
+    def _to_robot(self, y_cam: Vec3, b_cam: Vec3, quality: dict[str, float | bool | str]) -> Observation:
         """Camera-frame parameters → robot frame (mount yaw ψ, offset o), then canonical.
 
         w = Y + Rot(Y3)·c and a = o + Rot(ψ)·c give y3 = Y3 − ψ, (y1, y2) = (Y1, Y2) − Rot(y3)·o;
@@ -253,19 +289,25 @@ class TileObserver:
             return None
         coherence = math.hypot(re4, im4) / e4
         theta0 = 0.25 * math.atan2(im4, re4)
-        obs = self._fold_and_fit(jf, theta0, coherence, spread, shaded)
-        if obs is None or abs(obs[1]) <= _MAX_HEADING_STEP_RAD:
-            return None if obs is None else obs[0]
-        # The first orientation was off by more than the fold tolerates well: fold again there.
-        obs = self._fold_and_fit(jf, theta0 + obs[1], coherence, spread, shaded)
-        if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
+        ratio = self._fold_ratio
+        obs = self._fold_and_fit(jf, theta0, ratio, coherence, spread, shaded)
+        if obs is None:
             return None
+        if abs(obs[1]) > _MAX_HEADING_STEP_RAD or abs(obs[2] / ratio - 1.0) > _MAX_FOLD_SCALE_ERROR:
+            # The first orientation or scale was off by more than the fold tolerates well (it
+            # smears the lines by the error × a block's length): fold again at the measured ones.
+            ratio = _clamp_ratio(obs[2])
+            obs = self._fold_and_fit(jf, theta0 + obs[1], ratio, coherence, spread, shaded)
+            if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
+                return None
+        self._fold_ratio = _clamp_ratio(obs[2])
         return obs[0]
 
     def _fold_and_fit(
-        self, jf: np.ndarray, theta0: float, coherence: float, spread: float, shaded: float
-    ) -> tuple[Observation, float] | None:
-        """Steps 2–4 at orientation theta0: the observation and the heading correction it made.
+        self, jf: np.ndarray, theta0: float, ratio: float, coherence: float, spread: float, shaded: float
+    ) -> tuple[Observation, float, float] | None:
+        """Steps 2–4 at orientation theta0 and scale ratio × px_per_tile: the observation, the
+        heading correction it made and the scale it measured (relative to px_per_tile).
 
         `shaded`: the fraction of the frame dropped along shadow edges (it widens the bound).
         """
@@ -274,8 +316,8 @@ class TileObserver:
         p = self._period
         ct, st = math.cos(theta0), math.sin(theta0)
         cam = self.camera
-        k_u = cam.px_per_tile / (p * self._step)
-        k_v = cam.px_per_tile_v / (p * self._step)
+        k_u = ratio * cam.px_per_tile / (p * self._step)
+        k_v = ratio * cam.px_per_tile_v / (p * self._step)
         hj, wj = jf.shape
         wr = int(math.ceil((abs(ct) * wj + abs(st) * hj) / k_u)) | 1
         hr = int(math.ceil((abs(st) * wj + abs(ct) * hj) / k_v)) | 1
@@ -304,7 +346,46 @@ class TileObserver:
             rot, rc, cc, p, lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2,
             lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
         )  # fmt: skip
-        return self._fit(fam1, fam2, theta0, coherence, spread, shaded)
+        res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        if res is None:
+            return None
+        obs, delta, measured, phases = res
+        if "lattice" in str(obs.quality.get("mismatch_reason", "")):
+            self._recheck_lines(rot, phases, obs.quality)
+        return obs, delta, measured
+
+    def _recheck_lines(
+        self,
+        rot: np.ndarray,
+        phases: tuple[float, float],
+        quality: dict[str, float | bool | str],
+    ) -> None:
+        """A frame the lattice test flagged, folded again with each fold band holding one whole
+        period from mid-tile to mid-tile (at the fitted phases), and the test repeated there.
+
+        A fold band whose edge cuts a grout line sees one edge of it and the other of its
+        neighbour: where neighbouring lines differ in width (major lines, a laid floor's varying
+        grout) that shifts the band's phase by a fraction of the difference, which is no line
+        offset. Bands that never cut a line measure the lines' true positions.
+        """
+        p = self._period
+        hr, wr = rot.shape
+        o1 = int(round(p * (0.5 - phases[0]))) % p
+        o2 = int(round(p * (0.5 - phases[1]))) % p
+        lines = _line_layout(hr, wr, p, o1, o2)
+        fam1, fam2 = kernels.fold_families(
+            rot, (hr - 1) // 2, (wr - 1) // 2, p, lines.row_fold1, lines.row_phase1, lines.row_tan2,
+            lines.col_tan1, lines.col_fold2, lines.col_phase2, lines.nf1, lines.nt1, lines.nf2, lines.nt2,
+            lines.same,
+        )  # fmt: skip
+        fit = kernels.robust_fit(
+            fam1.reshape(8, -1), fam2.reshape(8, -1), float(p), 2, 4, fam1.shape[2], fam2.shape[2]
+        )
+        # No fit there: the evidence is the cut bands' alone, which the test cannot trust.
+        line_res = float(fit[16]) if fit[0] == 0 else 0.0
+        quality["line_residual_tiles"] = line_res
+        quality.pop("mismatch_reason", None)
+        self._mismatch(quality, float(fit[18]) if fit[0] == 0 else 0.0)
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
         """The log image of the working frame, NaN along a sharp change of illumination.
@@ -411,10 +492,11 @@ class TileObserver:
         fam1: np.ndarray,
         fam2: np.ndarray,
         theta0: float,
+        ratio: float,
         coherence: float,
         spread: float,
         shaded: float,
-    ) -> tuple[Observation, float] | None:
+    ) -> tuple[Observation, float, float, tuple[float, float]] | None:
         """Weighted robust LS of the local phases of both families (tile units; q_n, q_t moments in tiles):
 
             family 1: Y1_b = Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2]
@@ -424,17 +506,34 @@ class TileObserver:
         feature at q by q·(g·q)); block means of q and q² rather than block centres, so the
         intercepts are the phases at the principal point itself. `fam1`, `fam2`: the families'
         blocks as vision_kernels.fold_families returns them; the fit is vision_kernels.robust_fit.
+
+        Scale cancels from y1, y2 (a phase is a pixel offset over the period measured in the same
+        frame): α measures the frame's own period, the true scale being ratio·px_per_tile/(1 + α).
+        The configured scale is a prior for the fold and a check (`_mismatch`).
         """
         fit = kernels.robust_fit(
-            fam1.reshape(8, -1), fam2.reshape(8, -1), float(self._period), _MIN_BLOCKS, _MIN_BLOCKS_TOTAL
+            fam1.reshape(8, -1),
+            fam2.reshape(8, -1),
+            float(self._period),
+            _MIN_BLOCKS,
+            _MIN_BLOCKS_TOTAL,
+            fam1.shape[2],
+            fam2.shape[2],
         )
         if fit[0] != 0:
             return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
-        sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:])
+        sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:9])
+        a1, a2, sa1, sa2, g1, g2, g3, line_res, _, band_noise, ga1, ga2 = (float(v) for v in fit[9:21])
+        # One scale for both families (square pixels; px_per_tile_v carries any anisotropy), their
+        # inverse-variance mean.
+        wa1, wa2 = 1.0 / max(sa1 * sa1, 1e-18), 1.0 / max(sa2 * sa2, 1e-18)
+        alpha = (wa1 * a1 + wa2 * a2) / (wa1 + wa2)
+        se_alpha = 1.0 / math.sqrt(wa1 + wa2)
+        measured = ratio / (1.0 + alpha)
         y1 = wrap_half(sol0)
         y2 = wrap_half(sol2)
         y3 = theta0 + delta  # rad: δ' was fitted per tile of q, i.e. δ itself
-        quality = {
+        quality: dict[str, float | bool | str] = {
             "coherence": coherence,
             "shaded_fraction": shaded,
             "contrast": spread,
@@ -444,14 +543,61 @@ class TileObserver:
             "se2_tiles": se2,
             "se3_rad": se3,
             "heading_correction_rad": delta,
+            "scale_px_per_tile": measured * self.camera.px_per_tile,
+            "scale_ratio": measured,
+            "scale_se": se_alpha * measured,
+            "line_residual_tiles": line_res,
+            "line_gain": max(g1, g2),
+            # The two families' scales: one camera sees both, so they differ only by noise and line
+            # offsets (a line off the lattice in a view of two or three is a scale change to its
+            # family's fit, and no residual shows it).
+            "scale_split": a1 - a2,
+            "scale_split_allowed": self.line_tol_tiles * (ga1 + ga2)
+            + _SCALE_K * math.sqrt(sa1 * sa1 + sa2 * sa2),
         }
-        bound = self._bound((se1, se2, se3), quality)
+        bound = self._bound((se1, se2, se3), (g1, g2, g3), measured, quality)
         if bound is None:
             return None
-        return self._to_robot((y1, y2, y3), bound, quality), delta
+        self._mismatch(quality, band_noise)
+        return self._to_robot((y1, y2, y3), bound, quality), delta, measured, (sol0, sol2)
 
-    def _bound(self, se: Vec3, quality: dict[str, float]) -> Vec3 | None:
-        """Half-widths: K standard errors of the fit plus a floor for the model error.
+    def _mismatch(self, quality: dict[str, float | bool | str], residual: float) -> None:
+        """Flag the frame (quality["mismatch"]) when its scale or its lines are not the model's.
+
+        Scale: the measured scale is outside px_per_tile·(1 ± scale_tol) by more than
+        _SCALE_K of its standard errors. Scales: the two line families measure scales further
+        apart than line offsets within ε (through the fit's gains) and _SCALE_K standard errors
+        allow. Lattice: a grout line (a fold band's median residual)
+        lies farther from the fitted lattice than a floor within the line tolerance allows,
+        ε·(1 + G) (its own offset and the fit's response to the others'), by more than noise
+        (_LINE_K × the blocks' spread within their bands, plus _LINE_FLOOR_PX). Only what is certainly
+        outside is flagged: the localizer drops a flagged frame as an outlier.
+        """
+        s0 = self.camera.px_per_tile
+        ratio = float(quality["scale_ratio"])
+        excess = abs(ratio - 1.0) - self.scale_tol - _SCALE_K * float(quality["scale_se"])
+        eps = self.line_tol_tiles
+        allowed = eps * (1.0 + float(quality["line_gain"])) + _LINE_K * residual + _LINE_FLOOR_PX / (ratio * s0)
+        reasons = []
+        if excess > 0.0:
+            reasons.append("scale")
+        if float(quality["line_residual_tiles"]) > allowed:
+            reasons.append("lattice")
+        if abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
+            reasons.append("scales")
+        quality["line_allowed_tiles"] = allowed
+        quality["mismatch"] = bool(reasons)
+        if reasons:
+            quality["mismatch_reason"] = "+".join(reasons)
+
+    def _bound(
+        self, se: Vec3, gains: Vec3, ratio: float, quality: dict[str, float | bool | str]
+    ) -> Vec3 | None:
+        """Half-widths: K standard errors of the fit plus a floor for the model error, plus the
+        line tolerance ε through the fit's worst-case gains G (vision_kernels.robust_fit): block
+        phases each off by up to ε move y1 by up to G1·ε (G ≥ 1; exactly 1 when the whole
+        floor is shifted, more when neighbouring lines stray in opposite senses), the heading by
+        up to G3·ε. `ratio`: the measured scale over px_per_tile (the pixel floor's tiles).
 
         The standard errors come from the fit's own residuals (robust scale), so they grow with
         noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
@@ -464,17 +610,23 @@ class TileObserver:
         0.9 of K = 8 (a shadow from above or below), hence the heading K and floor and the
         factor for shadowed frames (worst ratios then ~0.6 and ~0.75).
         """
-        shade = _BOUND_SHADED_FACTOR if quality.get("shaded_fraction", 0.0) > 0.0 else 1.0
+        shade = _BOUND_SHADED_FACTOR if float(quality.get("shaded_fraction", 0.0)) > 0.0 else 1.0
         k = _BOUND_K * self.bound_scale * shade
-        floor_pos = _BOUND_FLOOR_PX / self.camera.px_per_tile * self.bound_scale
+        floor_pos = _BOUND_FLOOR_PX / (ratio * self.camera.px_per_tile) * self.bound_scale
         b1 = k * se[0] + floor_pos
         b2 = k * se[1] + floor_pos
         k3 = _BOUND_K_HEADING * self.bound_scale * shade
         b3 = k3 * se[2] + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
-        quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
+        eps = self.line_tol_tiles
+        b1, b2, b3 = b1 + gains[0] * eps, b2 + gains[1] * eps, b3 + gains[2] * eps
+        quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         return (b1, b2, b3)
+
+
+def _clamp_ratio(ratio: float) -> float:
+    return min(max(ratio, 1.0 - _MAX_FOLD_SCALE_DEV), 1.0 + _MAX_FOLD_SCALE_DEV)
 
 
 def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray, np.ndarray]:
@@ -541,6 +693,24 @@ def _fold_layout(hr: int, wr: int, p: int) -> _FoldLayout:
     for a in (lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2, lay.col_phase2):
         a.flags.writeable = False  # shared by every frame of this size
     return lay
+
+
+@lru_cache(maxsize=256)
+def _line_layout(hr: int, wr: int, p: int, o1: int, o2: int) -> _FoldLayout:
+    """_fold_layout's with fold bands of exactly one period starting o1 rows (family 1) and o2 columns
+    (family 2) past the principal point, modulo P; the partial bands at the ends are incomplete
+    folds, which the fit ignores."""
+    base = _fold_layout(hr, wr, p)
+    rc, cc = (hr - 1) // 2, (wr - 1) // 2
+    b1 = (np.arange(hr) - rc - o1) // p
+    b2 = (np.arange(wr) - cc - o2) // p
+    b1 -= b1.min()
+    b2 -= b2.min()
+    b1.flags.writeable = False
+    b2.flags.writeable = False
+    return replace(
+        base, row_fold1=b1, col_fold2=b2, nf1=int(b1.max()) + 1, nf2=int(b2.max()) + 1, same=False
+    )
 
 
 def _band_of(edges: np.ndarray, idx: np.ndarray) -> np.ndarray:

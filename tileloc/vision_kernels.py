@@ -330,16 +330,35 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     return out
 
 
+FIT_SIZE = 21  # robust_fit's output length
+
+
 @_kernel
 def robust_fit(
-    f1: np.ndarray, f2: np.ndarray, p: float, min_blocks: int, min_blocks_total: int
+    f1: np.ndarray,
+    f2: np.ndarray,
+    p: float,
+    min_blocks: int,
+    min_blocks_total: int,
+    nt1: int = 1,
+    nt2: int = 1,
 ) -> np.ndarray:
     """Weighted robust least squares of both families' block phases (see TileObserver._fit).
 
-    Returns [status, Y1, Y2, δ, se(Y1), se(Y2), se(δ), σ², Σw/n]: status 0 is a fit; 1: too few
-    blocks; 2: no usable weight; 3: singular normal equations.
+    Returns FIT_SIZE values: [status, Y1, Y2, δ, se(Y1), se(Y2), se(δ), σ², Σw/n, α1, α2,
+    se(α1), se(α2), G1, G2, G3, line residual, its band's blocks, within-band noise, Gα1, Gα2]: status 0 is a fit; 1: too few
+    blocks; 2: no usable weight; 3: singular normal equations. α: the families' scale errors (the
+    phase drifts α·q: the true period is P/(1 + α) working pixels). G: the worst-case gains
+    Σ_i |∂Y1/∂φ_i|, Σ_i |∂Y2/∂φ_i|, Σ_i |∂δ/∂φ_i| (Gα1, Gα2: of α1, α2) of the linear estimator at the final weights:
+    block phases φ_i each off by at most ε move Y1 by at most G1·ε (line offsets of a laid
+    floor). Line residual: the largest |weighted median residual| over the fold bands with at
+    least two fitted blocks (a fold band holds one grout line; the median over its tangent bands
+    is that line's offset from the fitted lattice, which a stain in one block does not make):
+    `nt1`, `nt2` tangent bands a fold band (blocks i·nt .. i·nt + nt − 1 share fold band i).
+    Within-band noise: the robust scale (1.4826 × weighted median) of the blocks' residuals about
+    their band's median, which a line offset does not inflate (σ² does).
     """
-    out = np.zeros(9)
+    out = np.zeros(FIT_SIZE)
     k1 = f1.shape[1]
     k2 = f2.shape[1]
     n = k1 + k2
@@ -406,8 +425,8 @@ def robust_fit(
         for i in range(n):
             u = resid[i] * inv
             weights[i] = base[i] / (1.0 + u * u)
-    diag = np.empty(7)
-    if not _normal_inverse_diag(d, weights, diag):
+    inv = np.empty((7, 7))
+    if not _normal_inverse(d, weights, inv):
         out[0] = 3
         return out
     dof = max(n - 7, 1)
@@ -418,11 +437,58 @@ def robust_fit(
     out[1] = ref1 + sol[0]
     out[2] = ref2 + sol[2]
     out[3] = sol[4]
-    out[4] = math.sqrt(max(diag[0] * sigma2, 0.0))
-    out[5] = math.sqrt(max(diag[2] * sigma2, 0.0))
-    out[6] = math.sqrt(max(diag[4] * sigma2, 0.0))
+    out[4] = math.sqrt(max(inv[0, 0] * sigma2, 0.0))
+    out[5] = math.sqrt(max(inv[2, 2] * sigma2, 0.0))
+    out[6] = math.sqrt(max(inv[4, 4] * sigma2, 0.0))
     out[7] = sigma2
     out[8] = w_sum / n
+    out[9] = sol[1]
+    out[10] = sol[3]
+    out[11] = math.sqrt(max(inv[1, 1] * sigma2, 0.0))
+    out[12] = math.sqrt(max(inv[3, 3] * sigma2, 0.0))
+    for slot, r in ((13, 0), (14, 2), (15, 4), (19, 1), (20, 3)):
+        g = 0.0
+        for i in range(n):
+            acc = 0.0
+            for k in range(7):
+                acc += inv[r, k] * d[i, k]
+            g += abs(acc * weights[i])
+        out[slot] = g
+    worst = 0.0
+    worst_n = 0.0
+    # Each fitted block's residual about its band's median: noise and texture, not line offsets.
+    spread = np.zeros(n)
+    spread_w = np.zeros(n)
+    for fam in range(2):
+        k0 = 0 if fam == 0 else k1
+        kf = k1 if fam == 0 else k2
+        nt = max(nt1 if fam == 0 else nt2, 1)
+        for b0 in range(0, kf, nt):
+            m = 0
+            for i in range(b0, min(b0 + nt, kf)):
+                if base[k0 + i] > 0:
+                    m += 1
+            if m < 1:
+                continue
+            vals = np.empty(m)
+            wts = np.empty(m)
+            m = 0
+            for i in range(b0, min(b0 + nt, kf)):
+                if base[k0 + i] > 0:
+                    vals[m] = resid[k0 + i]
+                    wts[m] = base[k0 + i]
+                    m += 1
+            med = _weighted_median(vals, wts)
+            for i in range(b0, min(b0 + nt, kf)):
+                if base[k0 + i] > 0:
+                    spread[k0 + i] = abs(resid[k0 + i] - med)
+                    spread_w[k0 + i] = base[k0 + i]
+            if abs(med) > worst:
+                worst = abs(med)
+                worst_n = m
+    out[16] = worst
+    out[17] = worst_n
+    out[18] = 1.4826 * _weighted_median(spread, spread_w) if spread_w.sum() > 0 else math.sqrt(sigma2)
     return out
 
 
@@ -507,8 +573,8 @@ def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.n
 
 
 @_kernel
-def _normal_inverse_diag(d: np.ndarray, weights: np.ndarray, diag: np.ndarray) -> bool:
-    """The diagonal of (DᵀWD)⁻¹ (the parameters' unit variances); False if singular."""
+def _normal_inverse(d: np.ndarray, weights: np.ndarray, inv: np.ndarray) -> bool:
+    """(DᵀWD)⁻¹ into `inv` (its diagonal: the parameters' unit variances); False if singular."""
     m = d.shape[1]
     a = _normal_matrix(d, weights)
     perm = np.empty(m, dtype=np.int64)
@@ -520,7 +586,8 @@ def _normal_inverse_diag(d: np.ndarray, weights: np.ndarray, diag: np.ndarray) -
         e[:] = 0.0
         e[k] = 1.0
         _lu_solve(a, perm, e, x)
-        diag[k] = x[k]
+        for r in range(m):
+            inv[r, k] = x[r]
     return True
 
 

@@ -166,7 +166,7 @@ def test_every_robustness_condition_samples_and_renders(condition: str) -> None:
     case = sample_case(condition, rng)
     assert case.condition == condition
     img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
-    assert img.shape == (480, 640) and img.dtype == np.uint8
+    assert img.shape == (case.render_camera.height, case.render_camera.width) and img.dtype == np.uint8
     assert 20 < img.mean() < 235
 
 

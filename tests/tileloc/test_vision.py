@@ -10,7 +10,14 @@ import pytest
 
 from tileloc.geometry import canonicalize
 from tileloc.render import Effects, FloorModel, render
-from tileloc.robustness import ROBUSTNESS_CONDITIONS, sample_case
+from tileloc.robustness import (
+    DEFAULT_LINE_TOL_TILES,
+    DEFAULT_SCALE_TOL,
+    IDEAL_CONDITIONS,
+    ROBUSTNESS_CONDITIONS,
+    WORLD_CONDITIONS,
+    sample_case,
+)
 from tileloc.vision import CameraModel, Observation, TileObserver, component_errors, estimate_px_per_tile
 
 CAM = CameraModel(width=640, height=480, px_per_tile=103.0)
@@ -98,7 +105,7 @@ def test_hough_baseline_has_the_same_convention(pose: tuple[float, float, float]
     assert_within(obs, pose, pos_px=1.5, heading_deg=0.5, check_bound=False)
 
 
-@pytest.mark.parametrize("condition", ROBUSTNESS_CONDITIONS)
+@pytest.mark.parametrize("condition", IDEAL_CONDITIONS)
 def test_every_robustness_condition(condition: str) -> None:
     rng = np.random.default_rng(100 + ROBUSTNESS_CONDITIONS.index(condition))
     observers: dict[CameraModel, TileObserver] = {}
@@ -117,6 +124,35 @@ def test_every_robustness_condition(condition: str) -> None:
         errors.append(math.hypot(e[0], e[1]) * case.model_camera.px_per_tile)
     assert accepted >= frames - 1
     assert float(np.median(errors)) < 0.2
+
+
+@pytest.mark.parametrize("condition", WORLD_CONDITIONS)
+def test_world_conditions_hold_the_bound_inside_the_tolerances_and_flag_only_outside(condition: str) -> None:
+    rng = np.random.default_rng(200 + ROBUSTNESS_CONDITIONS.index(condition))
+    observers: dict[CameraModel, TileObserver] = {}
+    flagged = accepted = 0
+    for _ in range(8):
+        case = sample_case(condition, rng)
+        img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
+        observer = observers.setdefault(
+            case.model_camera,
+            TileObserver(case.model_camera, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL),
+        )
+        obs = observer.observe(img)
+        if obs is None:
+            continue
+        accepted += 1
+        outside = case.outside_tolerances()
+        if obs.quality["mismatch"]:
+            flagged += 1
+            assert outside, (condition, obs.quality)
+            continue
+        e = component_errors(obs.y, canonicalize(case.pose))
+        assert abs(e[0]) <= obs.bound[0] and abs(e[1]) <= obs.bound[1] and abs(e[2]) <= obs.bound[2]
+    if condition in ("laid_floor", "uneven_light", "scale_in"):
+        assert accepted >= 7 and flagged == 0  # inside the tolerances: read, and never flagged
+    if condition == "scale_out":
+        assert flagged == accepted > 0  # a camera 7-15 % off its configured scale: every frame says so
 
 
 def test_worst_robustness_levels_at_once_still_read_or_refuse() -> None:
