@@ -1,7 +1,8 @@
 """`tileloc bench vision`: speed, accuracy, acceptance and bound honesty of the vision (issue 4).
 
 Both methods run on the same frames: the robustness set of `tileloc.robustness.sample_case` (every
-condition, every heading, every offset) on a fixed seed, 640×480. Timing is of `observe()` alone,
+condition, every heading, every offset) on a fixed seed, 640×480 (the texel floor 256×384), observed
+at the default tolerances (robustness.DEFAULT_*). Timing is of `observe()` alone,
 on one core (cv2.setNumThreads(1)); rendering is not timed. Errors are modulo the symmetries
 (`tileloc.vision.component_errors`), position in pixels (tile units × px_per_tile), heading in
 degrees (the position error is the Euclidean norm of both components). A bound violation is a
@@ -21,7 +22,13 @@ import numpy as np
 
 from tileloc.geometry import canonicalize
 from tileloc.render import render
-from tileloc.robustness import ROBUSTNESS_CONDITIONS, sample_case
+from tileloc.robustness import (
+    DEFAULT_LINE_TOL_TILES,
+    DEFAULT_SCALE_TOL,
+    IDEAL_CONDITIONS,
+    ROBUSTNESS_CONDITIONS,
+    sample_case,
+)
 from tileloc.runtime.bench import Bench
 from tileloc.vision import CameraModel, TileObserver, component_errors
 
@@ -36,12 +43,21 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> dict[str, Any]:
-    accepted = [r for r in rows if r["accepted"]]
+    # A flagged frame (quality["mismatch"]) is an outlier to the localizer: its bound is not
+    # promised, so violations count the unflagged ones only. The flags' precision is the share
+    # of flagged frames whose world is truly outside the tolerances.
+    flagged = [r for r in rows if r["accepted"] and r["flagged"]]
+    accepted = [r for r in rows if r["accepted"] and not r["flagged"]]
+    ideal = [t for t, r in zip(times_s, rows, strict=True) if r["condition"] in IDEAL_CONDITIONS]
     out: dict[str, Any] = {
         "frames": frames,
         "median_ms": 1e3 * float(np.median(times_s)),
+        "median_ms_ideal_conditions": 1e3 * float(np.median(ideal)) if ideal else float("nan"),
         "p99_ms": 1e3 * float(np.percentile(times_s, 99)),
-        "acceptance": len(accepted) / max(frames, 1),
+        "acceptance": (len(accepted) + len(flagged)) / max(frames, 1),
+        "flagged": len(flagged),
+        "flag_precision": sum(r["outside"] for r in flagged) / len(flagged) if flagged else float("nan"),
+        "outside_frames": sum(r["outside"] for r in rows),
     }
     if not accepted:
         return out | {"bound_violation_rate": float("nan")}
@@ -50,6 +66,7 @@ def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> d
     bpos = np.array([r["bound_pos_px"] for r in accepted])
     bhead = np.array([r["bound_heading_deg"] for r in accepted])
     viol = np.array([r["violation"] for r in accepted])
+    out["bound_violations_outside_tolerances"] = int(sum(r["violation"] and r["outside"] for r in accepted))
     out |= {
         "median_pos_err_px": float(np.median(pos)),
         "p99_pos_err_px": float(np.percentile(pos, 99)),
@@ -65,11 +82,12 @@ def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> d
     per: dict[str, Any] = {}
     for cond in ROBUSTNESS_CONDITIONS:
         sel = [r for r in rows if r["condition"] == cond]
-        acc = [r for r in sel if r["accepted"]]
+        acc = [r for r in sel if r["accepted"] and not r["flagged"]]
         if not sel:
             continue
         per[cond] = {
             "acceptance": len(acc) / len(sel),
+            "flagged": sum(bool(r.get("flagged")) for r in sel),
             "median_pos_err_px": float(np.median([r["pos_err_px"] for r in acc])) if acc else float("nan"),
             "violations": int(sum(r["violation"] for r in acc)),
         }
@@ -88,7 +106,12 @@ def _measure(method: str, per_condition: int, seed: int) -> dict[str, Any]:
             img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
             obs_ = observers.get(case.model_camera)
             if obs_ is None:
-                obs_ = observers[case.model_camera] = TileObserver(case.model_camera, method=method)
+                obs_ = observers[case.model_camera] = TileObserver(
+                    case.model_camera,
+                    method=method,
+                    line_tol_tiles=DEFAULT_LINE_TOL_TILES,
+                    scale_tol=DEFAULT_SCALE_TOL,
+                )
                 obs_.observe(img)  # warm-up (first-call allocations are not the steady state)
             # Best of a few runs of the same frame: the machine may be shared, and contention only
             # ever adds time (as timeit does).
@@ -98,9 +121,14 @@ def _measure(method: str, per_condition: int, seed: int) -> dict[str, Any]:
                 obs = obs_.observe(img)
                 best = min(best, time.perf_counter() - t0)
             times.append(best)
-            row: dict[str, Any] = {"condition": cond, "accepted": obs is not None}
+            row: dict[str, Any] = {
+                "condition": cond,
+                "accepted": obs is not None,
+                "outside": case.outside_tolerances(),
+                "flagged": bool(obs is not None and obs.quality.get("mismatch", False)),
+            }
             if obs is not None:
-                s = case.model_camera.px_per_tile
+                s = case.render_camera.px_per_tile  # errors in the true image's pixels
                 e = component_errors(obs.y, canonicalize(case.pose))
                 row |= {
                     "pos_err_px": math.hypot(e[0], e[1]) * s,

@@ -350,7 +350,8 @@ class TileObserver:
         if res is None:
             return None
         obs, delta, measured, phases = res
-        if "lattice" in str(obs.quality.get("mismatch_reason", "")):
+        reason = str(obs.quality.get("mismatch_reason", ""))
+        if "lattice" in reason or "scales" in reason:
             self._recheck_lines(rot, phases, obs.quality)
         return obs, delta, measured
 
@@ -360,13 +361,14 @@ class TileObserver:
         phases: tuple[float, float],
         quality: dict[str, float | bool | str],
     ) -> None:
-        """A frame the lattice test flagged, folded again with each fold band holding one whole
+        """A frame the lattice or scales test flagged, folded again with each fold band holding one whole
         period from mid-tile to mid-tile (at the fitted phases), and the test repeated there.
 
         A fold band whose edge cuts a grout line sees one edge of it and the other of its
         neighbour: where neighbouring lines differ in width (major lines, a laid floor's varying
         grout) that shifts the band's phase by a fraction of the difference, which is no line
-        offset. Bands that never cut a line measure the lines' true positions.
+        offset (and tilts its family's scale). Bands that never cut a line measure the lines'
+        true positions.
         """
         p = self._period
         hr, wr = rot.shape
@@ -381,9 +383,13 @@ class TileObserver:
         fit = kernels.robust_fit(
             fam1.reshape(8, -1), fam2.reshape(8, -1), float(p), 2, 4, fam1.shape[2], fam2.shape[2]
         )
-        # No fit there: the evidence is the cut bands' alone, which the test cannot trust.
-        line_res = float(fit[16]) if fit[0] == 0 else 0.0
-        quality["line_residual_tiles"] = line_res
+        # No fit there: the evidence is the cut bands' alone, which the tests cannot trust.
+        ok = fit[0] == 0
+        quality["line_residual_tiles"] = float(fit[16]) if ok else 0.0
+        quality["scale_split"] = float(fit[9] - fit[10]) if ok else 0.0
+        quality["scale_split_allowed"] = (
+            self.line_tol_tiles * float(fit[19] + fit[20]) + _SCALE_K * math.hypot(fit[11], fit[12])
+        )
         quality.pop("mismatch_reason", None)
         self._mismatch(quality, float(fit[18]) if fit[0] == 0 else 0.0)
 

@@ -1,0 +1,198 @@
+"""The vision when the world is not the model (tile-math.md, "When the world is not the model").
+
+Each mechanism on its own: the grid's scale measured in every frame, the bound widened by the line
+tolerance, frames outside the tolerances flagged, and the renderer drawing a laid floor's lines
+where the floor description puts them (measured here on the image, independently of the vision).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from tileloc.camera import CameraModel
+from tileloc.floor import FloorSpec
+from tileloc.geometry import canonicalize
+from tileloc.render import Effects, FloorModel, build_texture, line_offsets_drawn, render
+from tileloc.vision import TileObserver, component_errors
+
+CAM = CameraModel(width=640, height=480, px_per_tile=103.0)
+FLOOR = FloorModel.with_grout_px(5.0, 103.0)
+
+
+def _poses(rng: np.random.Generator, n: int) -> list[tuple[float, float, float]]:
+    return [(rng.uniform(-6, 6), rng.uniform(-6, 6), rng.uniform(0, 2 * math.pi)) for _ in range(n)]
+
+
+def _within(obs: object, pose: tuple[float, float, float]) -> bool:
+    e = component_errors(obs.y, canonicalize(pose))  # type: ignore[attr-defined]
+    return all(abs(e[i]) <= obs.bound[i] for i in range(3))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("ratio", [0.96, 1.04])
+def test_scale_is_measured_within_a_third_of_a_percent_and_the_bound_holds(ratio: float) -> None:
+    # The camera is 4 % off the px_per_tile the vision is told (camera height, load, tyres).
+    rng = np.random.default_rng(int(ratio * 100))
+    true_cam = replace(CAM, px_per_tile=CAM.px_per_tile * ratio)
+    observer = TileObserver(CAM)
+    for pose in _poses(rng, 6):
+        obs = observer.observe(render(pose, true_cam, FLOOR, Effects(noise_sigma=2.0), rng))
+        assert obs is not None
+        assert obs.quality["scale_px_per_tile"] == pytest.approx(true_cam.px_per_tile, rel=0.003)
+        assert obs.quality["mismatch"] is False  # inside the default scale tolerance of 5 %
+        assert _within(obs, pose)
+
+
+def test_a_fresh_observer_measures_the_scale_on_its_first_frame() -> None:
+    rng = np.random.default_rng(5)
+    true_cam = replace(CAM, px_per_tile=CAM.px_per_tile * 0.96)
+    pose = (0.31, -0.22, 0.7)
+    obs = TileObserver(CAM).observe(render(pose, true_cam, FLOOR, Effects(noise_sigma=2.0), rng))
+    assert obs is not None and _within(obs, pose)
+    assert obs.quality["scale_ratio"] == pytest.approx(0.96, rel=0.003)
+
+
+def test_line_tolerance_widens_the_bound_by_at_least_itself() -> None:
+    rng = np.random.default_rng(2)
+    img = render((0.2, 0.1, 0.3), CAM, FLOOR, Effects(noise_sigma=2.0), rng)
+    eps = 0.004
+    plain = TileObserver(CAM).observe(img)
+    wide = TileObserver(CAM, line_tol_tiles=eps).observe(img)
+    assert plain is not None and wide is not None
+    assert wide.y == pytest.approx(plain.y, abs=1e-12)  # the estimate is the same; only the bound grows
+    for i in (0, 1):
+        # Lines each up to ε off move the lattice's phase by up to G·ε, G ≥ 1 (a whole row shifted: 1).
+        assert wide.bound[i] - plain.bound[i] >= eps * (1 - 1e-9)
+    assert wide.bound[2] > plain.bound[2]
+
+
+def test_a_laid_floor_within_the_line_tolerance_stays_inside_the_widened_bound() -> None:
+    rng = np.random.default_rng(3)
+    size_m, tol_m = 0.166, 0.001
+    spec = FloorSpec(size_m=size_m, grout_m=0.008, texture="plain", line_offset_m=tol_m, seed=4)
+    eps = tol_m / size_m
+    observer = TileObserver(CAM, line_tol_tiles=eps)
+    for pose in _poses(rng, 8):
+        obs = observer.observe(render(pose, CAM, spec.model(), Effects(noise_sigma=2.0), rng))
+        assert obs is not None and _within(obs, pose)
+        assert obs.quality["mismatch"] is False
+
+
+@pytest.mark.parametrize("ratio", [0.88, 1.1])
+def test_a_camera_outside_the_scale_tolerance_is_flagged_with_its_figure(ratio: float) -> None:
+    rng = np.random.default_rng(11)
+    true_cam = replace(CAM, px_per_tile=CAM.px_per_tile * ratio)
+    obs = TileObserver(CAM, scale_tol=0.05).observe(render((0.4, 0.1, 1.0), true_cam, FLOOR, Effects(), rng))
+    assert obs is not None
+    assert obs.quality["mismatch"] is True
+    assert "scale" in str(obs.quality["mismatch_reason"])
+    assert obs.quality["scale_ratio"] == pytest.approx(ratio, rel=0.003)
+    # The same frame against a tolerance that admits it is no mismatch.
+    wide = TileObserver(CAM, scale_tol=0.15).observe(render((0.4, 0.1, 1.0), true_cam, FLOOR, Effects(), rng))
+    assert wide is not None and wide.quality["mismatch"] is False
+
+
+def test_a_grout_line_far_off_the_lattice_is_flagged_and_a_lattice_floor_is_not() -> None:
+    rng = np.random.default_rng(12)
+    # One line of each atlas of 8 laid 6 mm (3.6 % of a tile) off, seen at the frame's centre.
+    spec = FloorSpec(size_m=0.166, grout_m=0.005, texture="plain", shifted_line_m=0.006)
+    observer = TileObserver(CAM, line_tol_tiles=0.0005 / 0.166)
+    flagged = 0
+    for x2 in (0.1, 0.3, -0.2):
+        for heading in (0.0, 0.4, 1.2):
+            pose = (0.45, x2, heading)  # the shifted line (w1 = 0) runs near the principal point
+            obs = observer.observe(render(pose, CAM, spec.model(), Effects(noise_sigma=2.0), rng))
+            assert obs is not None
+            if obs.quality["mismatch"]:
+                flagged += 1
+                assert "lattice" in str(obs.quality["mismatch_reason"])
+                assert obs.quality["line_residual_tiles"] > obs.quality["line_allowed_tiles"]
+            else:
+                assert _within(obs, pose)  # survived, then
+    assert flagged >= 3  # seen square on, it is flagged; obliquely, the bound still holds
+    for pose in _poses(rng, 6):
+        obs = observer.observe(render(pose, CAM, FLOOR, Effects(noise_sigma=2.0), rng))
+        assert obs is not None and obs.quality["mismatch"] is False
+
+
+def test_vision_tolerances_are_checked() -> None:
+    with pytest.raises(ValueError, match="line_tol_tiles"):
+        TileObserver(CAM, line_tol_tiles=-0.1)
+    with pytest.raises(ValueError, match="scale_tol"):
+        TileObserver(CAM, scale_tol=0.9)
+
+
+# --------------------------------------------------------------------------------------------------
+# The renderer's laid floor, measured on the texture and on the image.
+def _grout_centres(profile: np.ndarray, p: int) -> np.ndarray:
+    """Centroid of darkness within half a tile of each lattice line k·p of a 1-D grey profile."""
+    dark = np.clip(float(np.median(profile)) - profile.astype(np.float64), 0.0, None)
+    n = profile.size
+    x = np.arange(n)
+    out = []
+    for k in range(n // p):
+        rel = (x - k * p + n / 2.0) % n - n / 2.0
+        near = np.abs(rel) < p / 2.0
+        out.append(float(np.sum(rel[near] * dark[near]) / np.sum(dark[near])) / p)
+    return np.asarray(out)
+
+
+def test_the_texture_draws_each_line_at_its_offset_with_its_width() -> None:
+    spec = FloorSpec(
+        size_m=0.166, grout_m=0.006, texture="plain", line_offset_m=0.004, grout_width_var=0.4, seed=7
+    )
+    floor = replace(spec.model(), tile_shade_sigma=0.0)
+    p = 100
+    tex = build_texture(floor, p)
+    row = tex[p // 2]  # a row through tile interiors: it crosses the lines of constant w1
+    offsets_m = spec.line_offsets_m()[0]
+    assert np.max(np.abs(offsets_m)) > 0.002  # the floor really is off the lattice
+    np.testing.assert_allclose(_grout_centres(row, p), offsets_m / 0.166, atol=0.002)
+    widths = [(row[int(k * p) - p // 3 : int(k * p) + p // 3] < 120).sum() for k in range(1, 8)]
+    expected = spec.line_widths_m()[0][1:8] / 0.166 * p
+    np.testing.assert_allclose(widths, expected, atol=1.5)
+
+
+def test_major_lines_and_texel_snapping() -> None:
+    spec = FloorSpec(
+        size_m=0.166, grout_m=0.004, texture="plain", major_every=4, major_grout_m=0.012, texel_m=0.0053
+    )
+    floor = replace(spec.model(), tile_shade_sigma=0.0)
+    assert floor.atlas_tiles == 8
+    p = 120
+    row = build_texture(floor, p)[p // 2]
+    dark = row < 120
+    runs = [
+        int(dark[k * p - p // 3 : k * p + p // 3].sum())
+        if k
+        else int(dark[: p // 3].sum() + dark[-p // 3 :].sum())
+        for k in range(8)
+    ]
+    assert runs[0] >= runs[1] + 3 and runs[4] >= runs[3] + 3  # every fourth line is a major one
+    # Snapped to a texel of 5.3 mm: each line's drawn width is a whole number of texels.
+    texel_px = 0.0053 / 0.166 * p
+    n_tex = round(8 * p / texel_px)
+    texel_px = 8 * p / n_tex
+    for w in runs:
+        assert abs(w / texel_px - round(w / texel_px)) < 0.35
+    # The drawn offsets (snapping included) are what the floor reports, within half a texel.
+    drawn = line_offsets_drawn(floor, 0)
+    np.testing.assert_allclose(_grout_centres(row, p), drawn, atol=0.004)
+    assert np.max(np.abs(drawn)) <= spec.max_line_offset_m() / 0.166 + 1e-9
+
+
+def test_uneven_light_brightens_the_specular_spot_and_darkens_the_corners() -> None:
+    spec = FloorSpec(
+        texture="plain", vignetting=0.4, specular=0.3, specular_radius_m=0.03, specular_offset_m=(0.05, 0.0)
+    )
+    fx = spec.lighting(Effects(), px_per_m=CAM.px_per_tile / spec.size_m)
+    img = render((0.5, 0.5, 0.0), CAM, replace(spec.model(), tile_shade_sigma=0.0), fx).astype(np.float64)
+    plain = render((0.5, 0.5, 0.0), CAM, replace(spec.model(), tile_shade_sigma=0.0)).astype(np.float64)
+    gain = img / np.maximum(plain, 1.0)
+    cx, cy = CAM.centre_px
+    spot_v = int(round(cy - 0.05 * CAM.px_per_tile / spec.size_m))  # 5 cm forward = image up
+    assert gain[spot_v - 3 : spot_v + 4, int(cx) - 3 : int(cx) + 4].mean() > 1.25
+    assert gain[:20, :20].mean() < 0.75  # vignetting
