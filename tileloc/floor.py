@@ -129,7 +129,9 @@ class FloorSpec:
     def model(self) -> FloorModel:
         """The renderer's floor, in tile units of this floor's period `size_m`."""
         levels = _LEVELS_DARK if self.grout_dark else _LEVELS_LIGHT
-        imperfect = bool(self.line_offset_m or self.grout_width_var or self.major_every or self.shifted_line_m)
+        imperfect = bool(
+            self.line_offset_m or self.grout_width_var or self.major_every or self.shifted_line_m
+        )
         extra: dict[str, object] = {}
         if imperfect:
             s = self.size_m

@@ -349,29 +349,36 @@ class TileObserver:
         res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
         if res is None:
             return None
-        obs, delta, measured, phases = res
-        reason = str(obs.quality.get("mismatch_reason", ""))
-        if "lattice" in reason or "scales" in reason:
-            self._recheck_lines(rot, phases, obs.quality)
-        return obs, delta, measured
+        reason = str(res[0].quality.get("mismatch_reason", ""))
+        if "lattice" in reason or "scales" in reason or _line_widths_differ(fam1, fam2):
+            res = self._refit_mid_tile(rot, res, theta0, ratio, coherence, spread, shaded)
+        return res[0], res[1], res[2]
 
-    def _recheck_lines(
+    def _refit_mid_tile(
         self,
         rot: np.ndarray,
-        phases: tuple[float, float],
-        quality: dict[str, float | bool | str],
-    ) -> None:
-        """A frame the lattice or scales test flagged, folded again with each fold band holding one whole
-        period from mid-tile to mid-tile (at the fitted phases), and the test repeated there.
+        first: tuple[Observation, float, float, tuple[float, float]],
+        theta0: float,
+        ratio: float,
+        coherence: float,
+        spread: float,
+        shaded: float,
+    ) -> tuple[Observation, float, float, tuple[float, float]]:
+        """The frame folded again with each fold band holding one whole period from mid-tile to
+        mid-tile (at the first fit's phases), and fitted again there.
 
         A fold band whose edge cuts a grout line sees one edge of it and the other of its
         neighbour: where neighbouring lines differ in width (major lines, a laid floor's varying
-        grout) that shifts the band's phase by a fraction of the difference, which is no line
-        offset (and tilts its family's scale). Bands that never cut a line measure the lines'
-        true positions.
+        grout) that shifts the band's phase by a fraction of the difference, a bias the fit's
+        residuals hardly show, and to the lattice tests a line offset (or a tilt of its family's
+        scale) that is not there. Bands that never cut a line measure the lines where they are.
+        Done when the first fit flagged the frame or its fold bands' amplitudes say the lines
+        differ in width. Without a fit there (too few whole bands), the first fit stands, less
+        the lattice flags it alone raised.
         """
         p = self._period
         hr, wr = rot.shape
+        phases = first[3]
         o1 = int(round(p * (0.5 - phases[0]))) % p
         o2 = int(round(p * (0.5 - phases[1]))) % p
         lines = _line_layout(hr, wr, p, o1, o2)
@@ -380,18 +387,14 @@ class TileObserver:
             lines.col_tan1, lines.col_fold2, lines.col_phase2, lines.nf1, lines.nt1, lines.nf2, lines.nt2,
             lines.same,
         )  # fmt: skip
-        fit = kernels.robust_fit(
-            fam1.reshape(8, -1), fam2.reshape(8, -1), float(p), 2, 4, fam1.shape[2], fam2.shape[2]
-        )
-        # No fit there: the evidence is the cut bands' alone, which the tests cannot trust.
-        ok = fit[0] == 0
-        quality["line_residual_tiles"] = float(fit[16]) if ok else 0.0
-        quality["scale_split"] = float(fit[9] - fit[10]) if ok else 0.0
-        quality["scale_split_allowed"] = (
-            self.line_tol_tiles * float(fit[19] + fit[20]) + _SCALE_K * math.hypot(fit[11], fit[12])
-        )
-        quality.pop("mismatch_reason", None)
-        self._mismatch(quality, float(fit[18]) if fit[0] == 0 else 0.0)
+        res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        if res is not None:
+            return res
+        quality = first[0].quality
+        if quality["mismatch"] and "scale" not in str(quality["mismatch_reason"]).split("+"):
+            quality["mismatch"] = False
+            quality.pop("mismatch_reason", None)
+        return first
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
         """The log image of the working frame, NaN along a sharp change of illumination.
@@ -629,6 +632,25 @@ class TileObserver:
         b1, b2, b3 = b1 + gains[0] * eps, b2 + gains[1] * eps, b3 + gains[2] * eps
         quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         return (b1, b2, b3)
+
+
+# Fold bands whose mean block amplitudes differ by this factor hold lines of different widths
+# (a major line's fundamental is weaker or stronger than a minor one's): refit at mid-tile bands.
+_WIDTH_AMPLITUDE_RATIO = 1.3
+
+
+def _line_widths_differ(fam1: np.ndarray, fam2: np.ndarray) -> bool:
+    """Whether any family's fold bands hold lines of visibly different widths (amplitudes)."""
+    for fam in (fam1, fam2):
+        amp = fam[1]  # (fold bands, tangent bands); 0 where the block is incomplete
+        n = (amp > 0).sum(axis=1)
+        full = n >= 2
+        if full.sum() < 2:
+            continue
+        mean = amp.sum(axis=1)[full] / n[full]
+        if mean.max() > _WIDTH_AMPLITUDE_RATIO * mean.min():
+            return True
+    return False
 
 
 def _clamp_ratio(ratio: float) -> float:

@@ -468,7 +468,7 @@ def robust_fit(
             for i in range(b0, min(b0 + nt, kf)):
                 if base[k0 + i] > 0:
                     m += 1
-            if m < 1:
+            if m < 2:
                 continue
             vals = np.empty(m)
             wts = np.empty(m)
