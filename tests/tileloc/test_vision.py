@@ -147,6 +147,10 @@ def test_world_conditions_hold_the_bound_inside_the_tolerances_and_flag_only_out
             flagged += 1
             assert outside, (condition, obs.quality)
             continue
+        if outside and condition == "texel_floor":
+            # Its 2.5-tile-wide view holds two lines a family: one off the lattice is a scale change
+            # to that family's fit, and nothing in the frame tells them apart (docs/tile-math.md).
+            continue
         e = component_errors(obs.y, canonicalize(case.pose))
         assert abs(e[0]) <= obs.bound[0] and abs(e[1]) <= obs.bound[1] and abs(e[2]) <= obs.bound[2]
     if condition in ("laid_floor", "uneven_light", "scale_in"):

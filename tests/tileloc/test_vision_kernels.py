@@ -214,3 +214,31 @@ def test_kernels_compile_without_a_cache_where_numba_cannot_keep_one(monkeypatch
     f = K._kernel(lambda x: x + 1)
     assert f(1) == 2
     assert calls == [{"cache": True, "nogil": True}, {"cache": False, "nogil": True}]
+
+
+def test_robust_fit_reports_scales_worst_case_gains_and_the_offset_line() -> None:
+    p = 60.0
+    truth = TRUTH | {"a1": 0.03, "a2": 0.03}  # the camera 3 % off its configured scale
+    f1, f2 = _blocks_from_model(truth, 16, p, seed=9)
+    fit = K.robust_fit(f1, f2, p, 4, 12, 4, 4)
+    assert fit.size == K.FIT_SIZE
+    assert fit[9] == pytest.approx(0.03, abs=1e-12) and fit[10] == pytest.approx(0.03, abs=1e-12)
+    # Worst-case gains: perturbing every block phase by ±ε in the sign of its coefficient moves
+    # Y1 by G1·ε, and no choice of signs moves it further.
+    eps = 1e-7  # far below the robust scale's floor: the weights stay as they are
+    for slot, row in ((13, 1), (14, 2)):
+        best = 0.0
+        for fam in (0, 1):
+            for i in range(16):
+                g1, g2 = f1.copy(), f2.copy()
+                (g1 if fam == 0 else g2)[0, i] += eps
+                best += abs(K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps
+        assert fit[slot] >= 1.0  # a whole floor shifted by ε moves the intercept by ε
+        assert fit[slot] == pytest.approx(best, rel=0.02)
+    # A whole fold band (four blocks: one grout line) laid 0.03 tile off: the line residual shows
+    # (three reweighting steps leave part of it in the fit), the within-band noise does not.
+    clean_res = fit[16]
+    f1[0, 4:8] += 0.03
+    off = K.robust_fit(f1, f2, p, 4, 12, 4, 4)
+    assert off[16] > 0.008 > 100 * clean_res and off[17] == 4
+    assert off[18] < 0.25 * off[16]
