@@ -388,8 +388,15 @@ class TileObserver:
             lines.same,
         )  # fmt: skip
         res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
-        if res is not None:
-            return res
+        if res is not None and abs(res[0].y[2] - first[0].y[2]) < QUARTER_PI:
+            # Each fit's bound holds unless its own defect strikes (a cut band for the first; too few
+            # whole bands for this one, whose residuals then say little): the truth lies within
+            # max(b, |Δy| + b_first) of this fit's y when either bound holds.
+            y, b, yf, bf = res[0].y, res[0].bound, first[0].y, first[0].bound
+            dy = (wrap_half(y[0] - yf[0]), wrap_half(y[1] - yf[1]), wrap_pi(y[2] - yf[2]))
+            bound = tuple(max(b[i], abs(dy[i]) + bf[i]) for i in range(3))
+            res[0].quality["bound_px"] = max(bound[0], bound[1]) * self.camera.px_per_tile
+            return Observation(y=y, bound=bound, quality=res[0].quality), res[1], res[2], res[3]  # type: ignore[arg-type]
         quality = first[0].quality
         if quality["mismatch"] and "scale" not in str(quality["mismatch_reason"]).split("+"):
             quality["mismatch"] = False
