@@ -649,7 +649,9 @@ _WIDTH_AMPLITUDE_RATIO = 1.3
 def _line_widths_differ(fam1: np.ndarray, fam2: np.ndarray) -> bool:
     """Whether any family's fold bands hold lines of visibly different widths (amplitudes)."""
     for fam in (fam1, fam2):
-        amp = fam[1]  # (fold bands, tangent bands); 0 where the block is incomplete
+        # (fold bands, tangent bands), 0 where the block is incomplete; the amplitude per pixel
+        # (the kernel's is × √pixels, the weight it gets).
+        amp = fam[1] / np.sqrt(np.maximum(fam[2], 1.0))
         n = (amp > 0).sum(axis=1)
         full = n >= 2
         if full.sum() < 2:
