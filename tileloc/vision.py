@@ -597,9 +597,12 @@ class TileObserver:
         reasons = []
         if excess > 0.0:
             reasons.append("scale")
-        if float(quality["line_residual_tiles"]) > allowed:
+        # A dropped shadow-edge band cuts grout lines as a fold band's edge does (_refit_mid_tile),
+        # and no refold undoes it: the line tests then have no evidence they can trust.
+        unmasked = float(quality.get("shaded_fraction", 0.0)) == 0.0
+        if unmasked and float(quality["line_residual_tiles"]) > allowed:
             reasons.append("lattice")
-        if abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
+        if unmasked and abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
             reasons.append("scales")
         quality["line_allowed_tiles"] = allowed
         quality["mismatch"] = bool(reasons)
