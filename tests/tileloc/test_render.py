@@ -8,17 +8,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tileloc.render import (
-    DEFAULT_CAMERA,
-    ROBUSTNESS_CONDITIONS,
-    Effects,
-    FloorModel,
-    FloorRenderer,
-    build_texture,
-    render,
-    sample_case,
-)
-from tileloc.vision import CameraModel
+from tileloc.camera import CameraModel
+from tileloc.render import Effects, FloorModel, FloorRenderer, build_texture, render
+from tileloc.robustness import DEFAULT_CAMERA, ROBUSTNESS_CONDITIONS, sample_case
 
 CAM = CameraModel(width=160, height=120, px_per_tile=40.0)
 FLOOR = FloorModel(grout_width_tiles=0.1, tile_shade_sigma=0.0)
@@ -174,7 +166,7 @@ def test_every_robustness_condition_samples_and_renders(condition: str) -> None:
     case = sample_case(condition, rng)
     assert case.condition == condition
     img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
-    assert img.shape == (480, 640) and img.dtype == np.uint8
+    assert img.shape == (case.render_camera.height, case.render_camera.width) and img.dtype == np.uint8
     assert 20 < img.mean() < 235
 
 
