@@ -48,7 +48,15 @@ class RobotConfig(Section):
 
 
 class TilesConfig(Section):
+    """What the robot believes about the floor, with the tolerances it is known to (docs/tolerances.md)."""
+
     size_m: Pos = 0.166
+    # The period is known to ± this: a tape over N tiles gives (tape error) / N. 0.1 mm: a tape
+    # read to ±1 mm over ten tiles. The metric set widens by 2·d·size_tol_m at d tiles from the origin.
+    size_tol_m: NonNeg = 0.0001
+    # How far any grout line may lie off the ideal lattice (laying error): the observation's
+    # position bound grows by this.
+    line_tol_m: NonNeg = 0.0005
     grout_m: NonNeg = 0.004
     grout_dark: bool = True
     texture: Literal["plain", "marble", "speckle"] = "marble"
@@ -60,6 +68,15 @@ class CameraConfig(Section):
     height: PosInt = 480
     fps: Pos = 30.0
     px_per_tile: Pos = 120.0
+    # Relative uncertainty of px_per_tile (camera height changes with load and tyres): a frame whose
+    # measured scale is outside px_per_tile·(1 ± scale_tol) is flagged as a model mismatch.
+    scale_tol: Annotated[float, msgspec.Meta(ge=0, lt=0.5)] = 0.05
+    # Exposure mid-point to the frame's stamp, and how well that is known: the localizer places each
+    # observation at stamp − latency_s ± latency_tol_s. The driver stamps with the V4L2 buffer time
+    # (a few ms after the exposure) where the backend gives it, else at grab (30-100 ms late);
+    # measure yours with `tileloc calibrate --latency run.mcap`.
+    latency_s: NonNeg = 0.01
+    latency_tol_s: NonNeg = 0.005
     noise_std: NonNeg = 3.0
     blur_px: NonNeg = 0.7
     # Pinhole intrinsics [fx, fy, cx, cy] in px and OpenCV distortion [k1, k2, p1, p2, k3];
@@ -78,8 +95,10 @@ class CompassConfig(Section):
     rate_hz: Pos = 50.0
     noise_std_rad: NonNeg = 0.002
     bias_rad: float = 0.0
-    # Guaranteed half-width of |measured − true heading| the localizer assumes.
-    bound_rad: Pos = 0.02
+    # Guaranteed half-width of |measured − true heading| the localizer assumes. Wide: indoors a
+    # magnetometer is 5-20° off near steel, and the compass only has to pick the quadrant (the
+    # vision's heading does the fine work). A compass that disagrees beyond it is set aside.
+    bound_rad: Pos = 0.35
     # Age of a heading when it is stamped (device sampling to driver receive): the localizer widens
     # the bound by |turn rate| x this, since a stamp that late misplaces a turning heading. 30 ms: the
     # CAN driver stamps SBG frames at its 200 Hz tick, behind the device's own cycle and, on a loaded
@@ -226,6 +245,64 @@ class SimConfig(Section):
     camera: SimCameraConfig = msgspec.field(default_factory=SimCameraConfig)
 
 
+def _mirror(name: str, of: type[Section], extra: list[tuple[str, Any, Any]], doc: str) -> type[Section]:
+    """A section whose keys are `of`'s, each defaulting to None ("as the robot believes"), plus
+    world-only keys: what the world IS, apart from what the robot believes it to be."""
+    mirrored = [(f.name, f.type | None, None) for f in msgspec.structs.fields(of)]
+    cls = msgspec.defstruct(
+        name, mirrored + extra, bases=(Section,), kw_only=True, forbid_unknown_fields=True, module=__name__
+    )
+    cls.__doc__ = doc
+    return cls
+
+
+WorldTilesConfig = _mirror(
+    "WorldTilesConfig",
+    TilesConfig,
+    [
+        # Each grout line displaced off the ideal lattice by a random offset up to this (per line, seeded).
+        ("line_offset_m", NonNeg, 0.0),
+        # Grout width varies per line by up to this fraction of tiles.grout_m.
+        ("grout_width_var", Prob, 0.0),
+        # A major (wider) grout line every N tiles (0: none), this wide.
+        ("major_every", Annotated[int, msgspec.Meta(ge=0)], 0),
+        ("major_grout_m", NonNeg, 0.0),
+        # The floor's texture is this coarse (m per texel): lines snap to it (0: fine).
+        ("texel_m", NonNeg, 0.0),
+    ],
+    "The floor the simulator renders: tiles.* unless set here, plus how it differs from a lattice.",
+)
+
+WorldCameraConfig = _mirror(
+    "WorldCameraConfig",
+    CameraConfig,
+    [
+        # Frames are delivered (and stamped, as the driver stamps them) this long after their
+        # exposure, ± a uniform jitter up to latency_jitter_s (in order, as a camera delivers them).
+        # latency_s unset: camera.latency_s.
+        ("latency_jitter_s", NonNeg, 0.0),
+        # Camera height drifting during a run: the scale wanders by up to this fraction of
+        # px_per_tile (a slow sine over height_drift_period_s).
+        ("height_drift", Annotated[float, msgspec.Meta(ge=0, lt=0.5)], 0.0),
+        ("height_drift_period_s", Pos, 120.0),
+        # A scale step at this time (s since the start; 0: none) by scale_step (a fraction).
+        ("scale_step_at_s", NonNeg, 0.0),
+        ("scale_step", Annotated[float, msgspec.Meta(gt=-0.5, lt=0.5)], 0.0),
+        # A specular spot (a ceiling light's reflection): relative brightness added at its centre.
+        ("specular", NonNeg, 0.0),
+    ],
+    "The camera the simulator films with: camera.* unless set here, plus late frames and drift.",
+)
+
+
+class WorldConfig(Section):
+    """The simulated world: what the floor and the camera ARE (world.tiles.*, world.camera.*
+    default to tiles.*, camera.*, what the robot believes). Only the simulator reads it."""
+
+    tiles: WorldTilesConfig = msgspec.field(default_factory=WorldTilesConfig)  # type: ignore[valid-type]
+    camera: WorldCameraConfig = msgspec.field(default_factory=WorldCameraConfig)  # type: ignore[valid-type]
+
+
 class Config(Section):
     robot: RobotConfig = msgspec.field(default_factory=RobotConfig)
     tiles: TilesConfig = msgspec.field(default_factory=TilesConfig)
@@ -237,6 +314,7 @@ class Config(Section):
     can: CanConfig = msgspec.field(default_factory=CanConfig)
     zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
+    world: WorldConfig = msgspec.field(default_factory=WorldConfig)
     # The node set `tileloc up` starts, by registered node name.
     nodes: list[str] = msgspec.field(default_factory=lambda: ["localizer", "controller"])
 
@@ -325,6 +403,19 @@ def load_config(
 
 def config_from_args(args: Any, extra_layers: list[dict[str, Any]] | None = None) -> Config:
     return load_config(getattr(args, "config", None), getattr(args, "overrides", None), extra_layers)
+
+
+def world_config(config: Config) -> Config:
+    """The config as the world is: tiles.* and camera.* overridden by what world.* sets (the
+    simulator renders and stamps with this; the robot's nodes keep `config`)."""
+    out: dict[str, Any] = {}
+    for section, base in (("tiles", config.tiles), ("camera", config.camera)):
+        w = getattr(config.world, section)
+        changes = {
+            f.name: getattr(w, f.name) for f in msgspec.structs.fields(base) if getattr(w, f.name) is not None
+        }
+        out[section] = msgspec.structs.replace(base, **changes)
+    return msgspec.structs.replace(config, **out)
 
 
 def to_dict(config: Config) -> dict[str, Any]:

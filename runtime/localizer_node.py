@@ -26,8 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from tileloc.intervals import div_posiv
 from tileloc.localizer import Estimate as CoreEstimate
-from tileloc.localizer import InputStatus, Localizer
+from tileloc.localizer import InputStatus, Localizer, metric_interval
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
 from tileloc.runtime.models import camera_model, localizer_params
@@ -40,18 +41,18 @@ IMAGE_HOLD_S = 0.1  # a held frame waits this long for odometry to arrive at all
 IMAGE_HOLD_MAX_S = 0.5  # and never longer than this, odometry or not
 STALL_PERIODS = 5  # odometry silent this many of its periods (node time): a backlog may be on its way
 HISTORY_WAIT_S = 2.0  # resumed: how long measurements wait for the driver's odometry history
-
-
-def _scale_out(iv: tuple[float, float], k: float) -> tuple[float, float]:
-    """[iv]·k for k > 0, rounded outward so the metric box still encloses the tile-unit one."""
-    return math.nextafter(iv[0] * k, -_INF), math.nextafter(iv[1] * k, _INF)
+#: Health says "model_mismatch" (not tracking, not lost) while at least this fraction of the recent
+#: frames is flagged: the floor or the camera is not what the configuration says.
+MISMATCH_STATUS_FRACTION = 0.5
 
 
 def to_message(est: CoreEstimate, size_m: float, image_stamp_ns: int, stamp_ns: int) -> m.Estimate:
-    """The core's estimate (tile units) as the wire's (metres)."""
+    """The core's estimate (tile units) as the wire's (metres): each box times the period interval
+    [L] the core used (its width grows with the distance from the origin), the point times L0."""
+    period = est.period_m if est.period_m[1] > 0 else (size_m, size_m)
 
     def box(b: Any) -> m.Box:
-        return (_scale_out(b[0], size_m), _scale_out(b[1], size_m), (b[2][0], b[2][1]))
+        return (metric_interval(b[0], period), metric_interval(b[1], period), (b[2][0], b[2][1]))
 
     x1, x2, x3 = est.point
     counters = {k: int(v) for k, v in vars(est.counters).items()}
@@ -65,6 +66,9 @@ def to_message(est: CoreEstimate, size_m: float, image_stamp_ns: int, stamp_ns: 
         heading_rad=x3,
         image_stamp_ns=image_stamp_ns,
         counters=counters,
+        period_m=period,
+        model_mismatch=est.model_mismatch,
+        compass_bias_rad=est.compass_bias_rad,
     )
 
 
@@ -154,6 +158,7 @@ class LocalizerNode(Node):
         self._awaiting_history = True
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
         self._timing = FrameTiming()
+        self._mismatch_figure = ""
         self.realtime_priority = config.localizer.realtime_priority
 
     # -- start and persistence -------------------------------------------------------------------
@@ -179,7 +184,11 @@ class LocalizerNode(Node):
         if r.start == "tile":
             return Localizer.known_tile(self.params, (math.floor(x_m / L), math.floor(y_m / L)))
         bx, by, bh = r.initial_bound
-        return Localizer.around(self.params, (x_m / L, y_m / L, heading), (bx / L, by / L, bh))
+        # Metres → tiles through the period interval: the prior holds whatever L in [L] the floor has.
+        tol = self.params.tile_size_tol_m
+        x1 = div_posiv(x_m - bx, x_m + bx, L - tol, L + tol)
+        x2 = div_posiv(y_m - by, y_m + by, L - tol, L + tol)
+        return Localizer(self.params, [(x1, x2, (heading - bh, heading + bh))])
 
     def _save(self) -> None:
         stamp = self.loc.stamp_ns
@@ -380,6 +389,14 @@ class LocalizerNode(Node):
             self.ctx.count("image_unreadable")
             self.loc.predict_to(max(msg.stamp_ns, self.loc.stamp_ns or 0))
         else:
+            mismatch = bool(obs.quality.get("mismatch", False))
+            if mismatch:
+                # The figures that flagged it (the vision names them), as one health string.
+                self._mismatch_figure = " ".join(
+                    f"{k}={float(v):.6g}"
+                    for k, v in sorted(obs.quality.items())
+                    if k != "mismatch" and _finite_number(v) and ("mismatch" in k or "scale" in k)
+                )
             self.ctx.publish(
                 "state/observation",
                 m.Observation(
@@ -387,10 +404,15 @@ class LocalizerNode(Node):
                     image_stamp_ns=msg.stamp_ns,
                     y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
                     bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
-                    quality={k: float(v) for k, v in obs.quality.items() if _finite_number(v)},
+                    quality={
+                        k: float(v)
+                        for k, v in obs.quality.items()
+                        if _finite_number(v) or isinstance(v, bool)
+                    },
                 ),
             )
-            self._account("observation", self.loc.on_observation(msg.stamp_ns, obs.y, obs.bound))
+            status = self.loc.on_observation(msg.stamp_ns, obs.y, obs.bound, mismatch=mismatch)
+            self._account("observation", status)
         self._publish(msg.stamp_ns)
 
     def tick(self) -> None:
@@ -407,8 +429,18 @@ class LocalizerNode(Node):
     def _publish(self, image_stamp_ns: int) -> None:
         est = self.loc.estimate()
         stamp = est.stamp_ns if est.stamp_ns is not None else self.ctx.now_ns()
-        self.ctx.set_status(est.status)
+        # A persistent model mismatch is what it is: not "lost" (the set is still guaranteed, from
+        # prediction), not "tracking" (the views are not being used).
+        mismatch = est.model_mismatch >= MISMATCH_STATUS_FRACTION
+        self.ctx.set_status("model_mismatch" if mismatch else est.status)
         self.ctx.set_detail("boxes", len(est.hypotheses))
+        self.ctx.set_detail("model_mismatch", round(est.model_mismatch, 3))
+        if self._mismatch_figure:
+            self.ctx.set_detail("model_mismatch_last", self._mismatch_figure)
+        if est.compass_bias_rad is not None:
+            self.ctx.set_detail("compass_bias_rad", round(est.compass_bias_rad, 4))
+        self.ctx.set_detail("compass", "set aside" if est.compass_set_aside else "in use")
+        self.ctx.set_detail("period_m", f"[{est.period_m[0]:.6f}, {est.period_m[1]:.6f}]")
         msg = to_message(est, self.size_m, image_stamp_ns, stamp)
         msg.published_ns = self.ctx.now_ns()
         self.ctx.publish("state/estimate", msg)

@@ -144,6 +144,13 @@ class Estimate(Message, kw_only=True):
     # latency figure, without the hop to whoever receives it.
     published_ns: NonNegInt = 0
     counters: dict[str, int] = {}
+    # The tile period interval [L] (m) the boxes were computed with (tile set × [L]: the width
+    # grows with the distance from the floor's origin); (0, 0) from an older localizer.
+    period_m: tuple[float, float] = (0.0, 0.0)
+    # Fraction of the recent frames the vision flagged as outside the model's tolerances.
+    model_mismatch: float = 0.0
+    # Compass bias estimated against the vision's heading (rad), when there is one.
+    compass_bias_rad: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

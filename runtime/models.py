@@ -45,6 +45,10 @@ def localizer_params(config: Config) -> LocalizerParams:
     max_speed = robot.max_wheel_speed_m_s
     return LocalizerParams(
         tile_size_m=config.tiles.size_m,
+        tile_size_tol_m=config.tiles.size_tol_m,
+        line_tol_m=config.tiles.line_tol_m,
+        obs_latency_s=config.camera.latency_s,
+        obs_latency_tol_s=config.camera.latency_tol_s,
         max_boxes=lc.max_boxes,
         window_n=lc.q_window,
         max_outliers_q=lc.q_outliers,
@@ -57,7 +61,8 @@ def localizer_params(config: Config) -> LocalizerParams:
         max_turn_rate_rad_s=3.0 * max_speed / robot.track_width_eff_m,
         slip_m_s=lc.slip_m_s,
         compass_bound_rad=config.compass.bound_rad,
-        max_latency_s=lc.max_latency_s,
+        # A frame's view is older than its stamp by up to latency + tolerance: keep that in reach.
+        max_latency_s=max(lc.max_latency_s, config.camera.latency_s + config.camera.latency_tol_s),
     )
 
 

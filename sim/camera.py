@@ -3,17 +3,23 @@
 There is one renderer in the project (tileloc.render); this module only translates config
 (metres, tiles.*, camera.*, sim.camera.*) into its terms (tile units, FloorModel, Effects) and
 adds what depends on the motion: motion blur along the direction of travel.
+
+It films the world as it IS (`world.tiles.*`, `world.camera.*`, each defaulting to what the robot
+believes, `runtime.config.world_config`), not as the localizer's config describes it: the period,
+the scale and its drift during a run are the world's.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
 
 from tileloc.render import Effects, FloorModel, FloorRenderer, renderer_for
-from tileloc.runtime.config import Config
-from tileloc.runtime.models import camera_model  # the same camera the localizer assumes
+from tileloc.runtime.config import Config, world_config
+from tileloc.runtime.models import camera_model  # the camera model the localizer's config also builds
+from tileloc.vision import CameraModel
 
 # Marble vein amplitude (grey levels) of tiles.texture; "speckle" is fine dirt instead.
 _MARBLE = {"plain": 0.0, "marble": 12.0, "speckle": 0.0}
@@ -53,20 +59,61 @@ def base_effects(config: Config) -> Effects:
     )
 
 
+def scale_factor(config: Config, t_s: float) -> float:
+    """The world camera's scale at t_s into the run, relative to world.camera.px_per_tile: a slow
+    height drift (a sine of amplitude height_drift) and a step of scale_step at scale_step_at_s."""
+    w = config.world.camera
+    f = 1.0 + w.height_drift * math.sin(2.0 * math.pi * t_s / w.height_drift_period_s)
+    if w.scale_step and w.scale_step_at_s and t_s >= w.scale_step_at_s:
+        f *= 1.0 + w.scale_step
+    return f
+
+
 class SimCamera:
-    """Renders frames from true poses (metres) with the config's floor and effects."""
+    """Renders frames from true poses (metres) with the world's floor and effects."""
 
     def __init__(self, config: Config, rng: np.random.Generator) -> None:
+        self.world_config = config
+        config = world_config(config)
         self.size_m = config.tiles.size_m
         self.model = camera_model(config)
+        self._models: dict[int, CameraModel] = {}
         self.floor = floor_model(config)
         self.effects = base_effects(config)
         self.exposure_time_s = config.sim.camera.exposure_time_s
         self.renderer: FloorRenderer = renderer_for(self.model, self.floor)
         self._rng = rng
 
-    def render(self, x_m: float, y_m: float, heading_rad: float, speed_m_s: float = 0.0) -> np.ndarray:
-        """HxW uint8 frame seen from the pose; `speed_m_s` (signed) sets the motion blur."""
+    def _scaled(self, t_s: float | None) -> None:
+        """Point the renderer at the camera of this instant (height drift, scale step)."""
+        f = 1.0 if t_s is None else scale_factor(self.world_config, t_s)
+        key = round((f - 1.0) * 1e5)  # 10 ppm steps: far below what any frame can show
+        if key == 0 and self.renderer.camera is self.model:
+            return
+        if not self.model.is_pinhole_affine:
+            return  # drift on a distorted camera would need new pixel maps; not simulated
+        cam = self._models.get(key)
+        if cam is None:
+            cam = (
+                self.model
+                if key == 0
+                else replace(self.model, px_per_tile=self.model.px_per_tile * (1 + key * 1e-5))
+            )
+            if len(self._models) > 256:
+                self._models.clear()
+            self._models[key] = cam
+        self.renderer.camera = cam
+
+    def px_per_tile_at(self, t_s: float) -> float:
+        """The world camera's true scale at t_s (what the vision should measure)."""
+        return self.model.px_per_tile * scale_factor(self.world_config, t_s)
+
+    def render(
+        self, x_m: float, y_m: float, heading_rad: float, speed_m_s: float = 0.0, t_s: float | None = None
+    ) -> np.ndarray:
+        """HxW uint8 frame seen from the pose; `speed_m_s` (signed) sets the motion blur; `t_s`
+        (seconds into the run) the camera's drifting scale."""
+        self._scaled(t_s)
         fx = self.effects
         blur_px = abs(speed_m_s) * self.exposure_time_s / self.size_m * self.model.px_per_tile
         if blur_px > 1.0:

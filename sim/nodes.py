@@ -14,11 +14,16 @@ executor wakes the node at exactly those instants (`attach_lockstep`), so sim ti
 zero and a run is deterministic; in real time `background()` sleeps until each due time on the
 wall clock. The truth is also published at every frame's stamp, so evaluation needs no
 interpolation for the estimates of that frame.
+
+Late frames (`world.camera.latency_s` ± `latency_jitter_s`): a frame is exposed (rendered) at its
+cadence instant and delivered later, stamped at delivery, as the camera driver stamps a grabbed
+frame; frames stay in order, as a camera delivers them.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import copy
 import logging
 import math
@@ -27,7 +32,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from tileloc.runtime.config import Config
+from tileloc.runtime.config import Config, world_config
 from tileloc.runtime.messages import Image, ImageHeader, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
 from tileloc.sim.camera import SimCamera
@@ -35,12 +40,13 @@ from tileloc.sim.world import NS, World
 
 # Real time: the last part of a wait for an event is a blocking sleep, to the event's instant.
 _PRECISE_SLEEP_S = 0.002
+_NEVER_NS = 2**62
 
 # Event kinds, in the order they run when due at the same instant. The frame first, so that in
 # real time it does not wait behind the other outputs of its instant: every third frame (30 fps)
 # falls on the 100 Hz and 50 Hz grids (and fell on the CAN polls' before those were put half a
 # period out of step; the frames behind a poll were the latency's slowest).
-CAMERA, TRUTH, COMPASS, ODOMETRY, CAN = range(5)
+CAMERA, TRUTH, COMPASS, ODOMETRY, CAN, DELIVERY = range(6)
 
 
 class Cadence:
@@ -59,6 +65,20 @@ class Cadence:
 
     def advance(self) -> None:
         self.k += 1
+
+
+class Deliveries:
+    """Exposed frames waiting to be delivered: due at the head's delivery stamp (a Cadence's face)."""
+
+    def __init__(self) -> None:
+        self.queue: collections.deque[tuple[int, Any]] = collections.deque()
+
+    @property
+    def due_ns(self) -> int:
+        return self.queue[0][0] if self.queue else _NEVER_NS
+
+    def advance(self) -> None:
+        self.queue.popleft()
 
 
 class SimNode(Node):
@@ -87,6 +107,11 @@ class SimNode(Node):
         cfg = self.config
         self.world = World(cfg)
         self.camera = SimCamera(cfg, self.world.rngs["camera"])  # builds the floor texture: ~0.5 s
+        wc = world_config(cfg).camera
+        self._latency_ns = int(round(wc.latency_s * NS))
+        self._jitter_ns = int(round(cfg.world.camera.latency_jitter_s * NS))
+        self._deliveries = Deliveries()
+        self._last_delivery_ns = 0
         if self.mode != "direct":
             self.emulator = make_emulator(cfg, self.world)  # parses the EDS and DBC: ~0.1 s
         # The world's clock starts once the slow parts are built: anchored before them, its first
@@ -96,8 +121,12 @@ class SimNode(Node):
         self.world.t_ns = t0
         if self.emulator is not None:
             self.emulator.start_at(t0)
-        self._cadences = {TRUTH: Cadence(t0, cfg.sim.truth_hz), CAMERA: Cadence(t0, cfg.camera.fps)}
+        self._t0_ns = t0
+        self._cadences = {TRUTH: Cadence(t0, cfg.sim.truth_hz), CAMERA: Cadence(t0, wc.fps)}
         self._emit = {TRUTH: self._truth, CAMERA: self._frame}
+        if self._latency_ns or self._jitter_ns:
+            self._cadences[DELIVERY] = self._deliveries  # type: ignore[assignment]
+            self._emit[DELIVERY] = self._deliver
         if self.mode == "direct":
             self._cadences[COMPASS] = Cadence(t0, cfg.compass.rate_hz)
             self._cadences[ODOMETRY] = Cadence(t0, cfg.odometry.rate_hz)
@@ -230,7 +259,7 @@ class SimNode(Node):
             ghost.step(dt_ns / NS)
             t += dt_ns
         p = ghost.pose
-        pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, ghost.speed_m_s)
+        pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, ghost.speed_m_s, self._run_s(due_ns))
         self._ahead = (due_ns, ghost.cmd_version, pixels, ghost)
         took = self.ctx.now_ns() - t0
         self._render_ns = took if self._render_ns == 0 else int(0.9 * self._render_ns + 0.1 * took)
@@ -270,10 +299,38 @@ class SimNode(Node):
         else:
             r = self.world.robot
             p = r.pose
-            pixels = self.camera.render(p.x_m, p.y_m, p.heading_rad, r.speed_m_s)
+            pixels = self.camera.render(
+                p.x_m, p.y_m, p.heading_rad, r.speed_m_s, self._run_s(self.world.t_ns)
+            )
         self._truth()
+        if DELIVERY in self._cadences:
+            self._expose_late(pixels)
+            return
+        self._publish_frame(self.world.t_ns, pixels)
+
+    def _run_s(self, t_ns: int) -> float:
+        return (t_ns - self._t0_ns) / NS
+
+    def _expose_late(self, pixels: Any) -> None:
+        """Queue the frame for delivery latency ± jitter after its exposure (now), in order."""
+        assert self.world is not None
+        jitter = 0
+        if self._jitter_ns:
+            jitter = int(self.world.rngs["camera_timing"].integers(-self._jitter_ns, self._jitter_ns + 1))
+        due = self.world.t_ns + max(self._latency_ns + jitter, 0)
+        due = max(due, self._last_delivery_ns + 1)  # a camera delivers its frames in order
+        self._last_delivery_ns = due
+        self._deliveries.queue.append((due, pixels))
+
+    def _deliver(self) -> None:
+        assert self.world is not None
+        stamp, pixels = self._deliveries.queue[0]
+        self._truth()
+        self._publish_frame(stamp, pixels)
+
+    def _publish_frame(self, stamp_ns: int, pixels: Any) -> None:
         header = ImageHeader(
-            stamp_ns=self.world.t_ns,
+            stamp_ns=stamp_ns,
             width=pixels.shape[1],
             height=pixels.shape[0],
             exposure=self.config.sim.camera.exposure,

@@ -39,7 +39,7 @@ def streams(seed: int, names: tuple[str, ...]) -> dict[str, np.random.Generator]
     return {name: np.random.default_rng(child) for name, child in zip(names, children, strict=True)}
 
 
-STREAMS = ("drive", "compass", "odometry", "camera")
+STREAMS = ("drive", "compass", "odometry", "camera", "camera_timing")
 
 
 @dataclass

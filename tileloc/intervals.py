@@ -86,6 +86,13 @@ def div_pos(alo: float, ahi: float, c: float) -> Iv:
     return _nextafter(alo / c, -_INF), _nextafter(ahi / c, _INF)
 
 
+def div_posiv(alo: float, ahi: float, clo: float, chi: float) -> Iv:
+    """[a] / [c] for an interval 0 < clo ≤ chi, outward (the tile period known to an interval)."""
+    lo = alo / (chi if alo >= 0.0 else clo)
+    hi = ahi / (clo if ahi >= 0.0 else chi)
+    return _nextafter(lo, -_INF), _nextafter(hi, _INF)
+
+
 def hull(alo: float, ahi: float, blo: float, bhi: float) -> Iv:
     return (alo if alo < blo else blo), (ahi if ahi > bhi else bhi)
 

@@ -98,7 +98,7 @@ from tileloc.contractors import (
     contract_observation,
     predict_box,
 )
-from tileloc.intervals import PI_HI, QUARTER_PI_LO, TWO_PI_LO, div_pos, mul, normalize_heading
+from tileloc.intervals import PI_HI, QUARTER_PI_LO, TWO_PI_LO, div_posiv, mul, normalize_heading
 
 _INF = math.inf
 MAX_SUBSTEPS = 200  # sub-steps of one prediction (10 s at the default max_substep_s)
@@ -114,6 +114,15 @@ class LocalizerParams:
     """Bounds and policies. Every bound is a guarantee the sensors must honour (not a σ)."""
 
     tile_size_m: float = 0.30
+    #: The period is known to ±this (issue 19): the state stays in tile units, where the lattice is
+    #: exact; odometry enters as Δs / [L] and the metric estimate is the tile set × [L].
+    tile_size_tol_m: float = 0.0
+    #: Grout lines lie up to this far off the ideal lattice: the observation's position bound grows
+    #: by line_tol_m / L_min (tile-math.md, "When the world is not the model").
+    line_tol_m: float = 0.0
+    #: A view holds at its stamp − obs_latency_s ± obs_latency_tol_s (exposure → stamp, camera.*).
+    obs_latency_s: float = 0.0
+    obs_latency_tol_s: float = 0.0
     #: Cap on the number of boxes kept (beyond it the closest boxes are merged).
     max_boxes: int = 64
     #: Cap on pieces produced by one contraction of one box (boxes spanning many tiles).
@@ -133,6 +142,17 @@ class LocalizerParams:
     compass_bound_rad: float = 0.05
     #: Consecutive compass fixes inconsistent with every box before the heading is reset to the compass.
     compass_reset_after: int = 3
+    #: A compass set aside (it disagreed beyond its bound), or any compass while lost, only picks the
+    #: quadrant: heading within ± this of it. Below π/4, so that one rotation branch of a view survives.
+    compass_quadrant_rad: float = 0.7
+    #: Consecutive fixes consistent within the stated bound before a set-aside compass is trusted again.
+    compass_trust_after: int = 50
+    #: Compass bias, estimated against the set's heading while that is narrower than this (the
+    #: vision's work, not the compass's), as a running mean with this gain per fix.
+    bias_heading_width_rad: float = 0.02
+    bias_gain: float = 0.02
+    #: model_mismatch: fraction of flagged frames over this many recent frames.
+    mismatch_window: int = 30
     #: Discretisation policy: enclosure over the span (guaranteed), split into sub-steps of at most this.
     max_substep_s: float = 0.05
     #: Spans longer than this (e.g. resuming after a crash) use the a-priori input bounds only.
@@ -156,6 +176,14 @@ class LocalizerParams:
             raise ValueError("need window_n ≥ 1, 0 ≤ max_outliers_q < window_n, max_boxes ≥ 1")
         if self.max_pieces < 4:
             raise ValueError("max_pieces must be ≥ 4 (one per rotation branch)")
+        if self.tile_size_tol_m >= self.tile_size_m:
+            raise ValueError("tile_size_tol_m must be below tile_size_m")
+        if self.obs_latency_s + self.obs_latency_tol_s > self.max_latency_s:
+            raise ValueError("obs_latency_s + obs_latency_tol_s must be within max_latency_s")
+        if not 0 < self.compass_quadrant_rad < QUARTER_PI_LO:
+            raise ValueError("compass_quadrant_rad must be in (0, π/4)")
+        if self.mismatch_window < 1 or self.bias_gain > 1:
+            raise ValueError("need mismatch_window ≥ 1 and bias_gain ≤ 1")
 
 
 class InputStatus(StrEnum):
@@ -166,6 +194,8 @@ class InputStatus(StrEnum):
     OUTLIER = "outlier"
     #: The set became empty: the localizer is now "lost" (and keeps predicting).
     LOST = "lost"
+    #: A frame the vision flagged as outside the model's tolerances: predicted over, never contracted on.
+    MISMATCH = "mismatch"
     STALE = "stale"
     INVALID = "invalid"
 
@@ -184,6 +214,9 @@ class Counters:
     relocks: int = 0
     gaps: int = 0
     capped_merges: int = 0
+    mismatch_observations: int = 0
+    #: Times the compass was set aside for disagreeing beyond its bound with the vision's heading.
+    compass_set_aside: int = 0
 
 
 @dataclass(frozen=True)
@@ -203,6 +236,19 @@ class Estimate:
     hull: Box
     point: tuple[float, float, float]  # centre of the most supported box (tile units, rad)
     counters: Counters = field(default_factory=Counters)
+    #: The tile period interval [L] (m) the metric set is computed with: x_m ∈ x_tiles · [L].
+    period_m: Interval = (0.0, 0.0)
+    #: Compass bias (measured − set heading, rad) estimated against the vision; None before any.
+    compass_bias_rad: float | None = None
+    #: The compass is set aside (it disagreed beyond its bound): it only picks the quadrant.
+    compass_set_aside: bool = False
+    #: Fraction of the recent frames flagged as model mismatches.
+    model_mismatch: float = 0.0
+
+
+def metric_interval(iv: Interval, period_m: Interval) -> Interval:
+    """Tile units → metres: [iv] · [L], outward (the width grows with the distance from the origin)."""
+    return mul(iv[0], iv[1], period_m[0], period_m[1])
 
 
 def _to_box6(b: Box) -> Box6:
@@ -262,6 +308,12 @@ class Localizer:
         self._compass_misses = 0
         self.counters = Counters()
         self._window_mask = (1 << params.window_n) - 1
+        L, tol = params.tile_size_m, params.tile_size_tol_m
+        self._L = (_nextafter(L - tol, -_INF), _nextafter(L + tol, _INF)) if tol > 0 else (L, L)
+        self._compass_aside = False
+        self._compass_agree = 0  # consecutive fixes within the stated bound while set aside
+        self._bias: float | None = None
+        self._mismatch: deque[bool] = deque(maxlen=params.mismatch_window)
 
     # -- construction helpers -----------------------------------------------------------------
 
@@ -328,8 +380,18 @@ class Localizer:
         return InputStatus.DELAYED
 
     def on_compass(self, stamp_ns: int, heading_rad: float, bound_rad: float | None = None) -> InputStatus:
-        """An absolute heading measurement heading_rad ± bound_rad (mod 2π)."""
-        b = self.params.compass_bound_rad if bound_rad is None else bound_rad
+        """An absolute heading measurement heading_rad ± bound_rad (mod 2π).
+
+        The compass only has to pick the quadrant; the vision's heading does the fine work. So a
+        compass that disagrees with every box `compass_reset_after` times running, while the boxes
+        are tracking, is set aside (its bound is wrong: steel nearby): from then on it contracts only
+        to ± `compass_quadrant_rad`, and is trusted again after `compass_trust_after` fixes within its
+        bound. While lost, the compass also only gives the quadrant, replacing the set's heading,
+        so the next view re-locks (a compass biased beyond its bound would otherwise keep every view
+        inconsistent, for ever). Only a compass that misses even the quadrant resets the heading.
+        """
+        p = self.params
+        b = p.compass_bound_rad if bound_rad is None else bound_rad
         stamp_ns = _stamp(stamp_ns)  # type: ignore[assignment]
         if stamp_ns is None or not _finite(heading_rad, b) or b < 0:
             self.counters.rejected_invalid += 1
@@ -337,14 +399,36 @@ class Localizer:
         status = self._advance(stamp_ns)
         if status is InputStatus.STALE:
             return status
-        a_lo = _nextafter(heading_rad - b, -_INF)
-        a_hi = _nextafter(heading_rad + b, _INF)
+        w = (0.0, 0.0)
         if status is InputStatus.DELAYED:
-            _, w = self._span_inputs(stamp_ns)
-            a_lo = _nextafter(a_lo + w[0], -_INF)
-            a_hi = _nextafter(a_hi + w[1], _INF)
+            _, u2 = self._span_rates(stamp_ns)
+            t_s = _dt_s(self._t_ns - stamp_ns)  # type: ignore[operator]
+            w = mul(u2[0], u2[1], t_s[0], t_s[1])
+        else:
+            self._sample_bias(float(heading_rad))
+        quadrant = max(b, p.compass_quadrant_rad)
+        wide = self._lost or self._compass_aside
+        bw = quadrant if wide else b
+        a_lo = _nextafter(_nextafter(heading_rad - bw, -_INF) + w[0], -_INF)
+        a_hi = _nextafter(_nextafter(heading_rad + bw, _INF) + w[1], _INF)
         if a_hi - a_lo >= TWO_PI_LO:
             return status  # no information
+        self.counters.compass_updates += 1
+        if self._lost:
+            # Lost: the set's heading may be the compass's own mistake; take only its quadrant.
+            h = normalize_heading(a_lo, a_hi)
+            self._boxes = [(bx[0], bx[1], bx[2], bx[3], h[0], h[1]) for bx in self._boxes]
+            self._reduce()
+            return status
+        if self._compass_aside:
+            t_lo = _nextafter(_nextafter(heading_rad - b, -_INF) + w[0], -_INF)
+            t_hi = _nextafter(_nextafter(heading_rad + b, _INF) + w[1], _INF)
+            if any(contract_heading(bx, t_lo, t_hi) is not None for bx in self._boxes):
+                self._compass_agree += 1
+                if self._compass_agree >= p.compass_trust_after:
+                    self._compass_aside = False
+            else:
+                self._compass_agree = 0
         boxes: list[Box6] = []
         masks: list[int] = []
         for box, mask in zip(self._boxes, self._masks, strict=True):
@@ -352,19 +436,24 @@ class Localizer:
             if c is not None:
                 boxes.append(c)
                 masks.append(mask)
-        self.counters.compass_updates += 1
         if not boxes:
             self.counters.compass_outliers += 1
             self._compass_misses += 1
-            if self._compass_misses < self.params.compass_reset_after:
+            if self._compass_misses < p.compass_reset_after:
                 return InputStatus.OUTLIER
-            # The compass has disagreed with every box several times running: trust it, reset the
-            # heading of every box to it, and say lost until an observation re-locks.
+            self._compass_misses = 0
+            if not wide:
+                # Beyond its bound, persistently, against the vision's heading: set it aside.
+                self._compass_aside = True
+                self._compass_agree = 0
+                self.counters.compass_set_aside += 1
+                return InputStatus.OUTLIER
+            # Even the quadrant disagrees: the set took the wrong rotation branch. Take the
+            # compass's quadrant and say lost until a view re-locks.
             h = normalize_heading(a_lo, a_hi)
             self._boxes = [(bx[0], bx[1], bx[2], bx[3], h[0], h[1]) for bx in self._boxes]
             self._masks = [0] * len(self._boxes)
             self._declare_lost()
-            self._compass_misses = 0
             return InputStatus.LOST
         self._compass_misses = 0
         self._boxes, self._masks = boxes, masks
@@ -372,10 +461,37 @@ class Localizer:
             self._reduce()
         return status
 
+    def _sample_bias(self, heading_rad: float) -> None:
+        """Running mean of (compass − set heading) while the set's heading is the vision's (narrow)."""
+        if self._lost or self._n_obs == 0 or not self._boxes:
+            return
+        best = self._boxes[0]
+        lo, hi = best[4], best[5]
+        for bx in self._boxes[1:]:
+            a = align_heading(best, bx)
+            lo, hi = min(lo, a[4]), max(hi, a[5])
+        if hi - lo > self.params.bias_heading_width_rad:
+            return
+        d = math.remainder(heading_rad - 0.5 * (lo + hi), math.tau)
+        if self._bias is None:
+            self._bias = d
+        else:
+            self._bias += self.params.bias_gain * math.remainder(d - self._bias, math.tau)
+
     def on_observation(
-        self, stamp_ns: int, y: tuple[float, float, float], bound: tuple[float, float, float]
+        self,
+        stamp_ns: int,
+        y: tuple[float, float, float],
+        bound: tuple[float, float, float],
+        mismatch: bool = False,
     ) -> InputStatus:
-        """A view y (tile parameters) with half-widths bound: contract with "x ~ y", q-relaxed."""
+        """A view y (tile parameters) with half-widths bound: contract with "x ~ y", q-relaxed.
+
+        The view holds at some instant of [stamp − obs_latency_s ∓ obs_latency_tol_s]: the state is
+        carried to the latest of them and the view is applied as a delayed measurement over the
+        whole interval. The position bound grows by line_tol_m / L_min. `mismatch`: the vision found
+        the frame outside the model's tolerances; it is predicted over and never contracted on.
+        """
         try:
             y1, y2, y3 = (float(v) for v in y)
             b1, b2, b3 = (float(v) for v in bound)
@@ -386,10 +502,20 @@ class Localizer:
         if stamp_ns is None or not _finite(y1, y2, y3, b1, b2, b3) or min(b1, b2, b3) < 0:
             self.counters.rejected_invalid += 1
             return InputStatus.INVALID
-        status = self._advance(stamp_ns)
+        p = self.params
+        t_lo = stamp_ns - round((p.obs_latency_s + p.obs_latency_tol_s) * 1e9)
+        t_hi = stamp_ns - round((p.obs_latency_s - p.obs_latency_tol_s) * 1e9)
+        status = self._advance(t_hi)
         if status is InputStatus.STALE:
             return status
-        p = self.params
+        if mismatch:
+            self.counters.mismatch_observations += 1
+            self._mismatch.append(True)
+            return InputStatus.MISMATCH
+        self._mismatch.append(False)
+        if p.line_tol_m > 0.0:
+            e = _nextafter(p.line_tol_m / self._L[0], _INF)
+            b1, b2 = _nextafter(b1 + e, _INF), _nextafter(b2 + e, _INF)
         yb = (
             _nextafter(y1 - b1, -_INF),
             _nextafter(y1 + b1, _INF),
@@ -399,12 +525,15 @@ class Localizer:
             _nextafter(y3 + b3, _INF),
         )
         delayed = None
-        if status is InputStatus.DELAYED:
-            u1, w = self._span_inputs(stamp_ns)
-            t_s = _dt_s(self._t_ns - stamp_ns)  # type: ignore[operator]
-            s = div_pos(*mul(u1[0], u1[1], t_s[0], t_s[1]), p.tile_size_m)
-            slip = self._slip(t_s[1])
-            delayed = (s, w, slip)
+        now = self._t_ns
+        assert now is not None
+        if now > t_lo:
+            # x(now) ∈ x(t) + displacement over [t, now] for some t in [t_lo, min(t_hi, now)].
+            u1, u2 = self._span_rates(t_lo)
+            dt = (_dt_s(max(now - t_hi, 0))[0], _dt_s(now - t_lo)[1])
+            s = div_posiv(*mul(u1[0], u1[1], dt[0], dt[1]), *self._L)
+            w = mul(u2[0], u2[1], dt[0], dt[1])
+            delayed = (s, w, self._slip(dt[1]))
         window = self._window_mask
         q = p.max_outliers_q
         new_boxes: list[Box6] = []
@@ -473,10 +602,9 @@ class Localizer:
         hidden = _stamp(hidden_ns)
         if hidden is None or hidden <= 0:
             return
-        p = self.params
         u1, u2 = self._extrapolate(self._t_ns + hidden)
         dt_hi = _dt_s(hidden)[1]
-        s_lo, s_hi = div_pos(*mul(u1[0], u1[1], 0.0, dt_hi), p.tile_size_m)
+        s_lo, s_hi = div_posiv(*mul(u1[0], u1[1], 0.0, dt_hi), *self._L)
         w_lo, w_hi = mul(u2[0], u2[1], 0.0, dt_hi)
         slip = self._slip(dt_hi)
         self._boxes = [predict_box(b, s_lo, s_hi, w_lo, w_hi, slip) for b in self._boxes]
@@ -534,6 +662,10 @@ class Localizer:
             hull=_to_box(hull),
             point=box_centre(best),
             counters=Counters(**asdict(self.counters)),
+            period_m=self._L,
+            compass_bias_rad=self._bias,
+            compass_set_aside=self._compass_aside,
+            model_mismatch=(sum(self._mismatch) / len(self._mismatch)) if self._mismatch else 0.0,
         )
 
     @property
@@ -560,6 +692,10 @@ class Localizer:
             "lost": self._lost,
             "compass_misses": self._compass_misses,
             "counters": asdict(self.counters),
+            "compass_aside": self._compass_aside,
+            "compass_agree": self._compass_agree,
+            "compass_bias_rad": self._bias,
+            "mismatch": list(self._mismatch),
         }
 
     @classmethod
@@ -584,6 +720,11 @@ class Localizer:
         loc._lost = bool(d["lost"])
         loc._compass_misses = int(d["compass_misses"])
         loc.counters = Counters(**d["counters"])
+        loc._compass_aside = bool(d.get("compass_aside", False))
+        loc._compass_agree = int(d.get("compass_agree", 0))
+        bias = d.get("compass_bias_rad")
+        loc._bias = None if bias is None else float(bias)
+        loc._mismatch.extend(bool(v) for v in d.get("mismatch", []))
         return loc
 
     # -- internals -----------------------------------------------------------------------------
@@ -677,7 +818,7 @@ class Localizer:
         rate = p.slip_m_s + (p.lost_growth_m_s if self._lost else 0.0)
         if rate == 0.0:
             return 0.0
-        return _nextafter(rate * dt_hi_s / p.tile_size_m, _INF)
+        return _nextafter(rate * dt_hi_s / self._L[0], _INF)
 
     def _predict(self, t1_ns: int, u1: Interval, u2: Interval) -> None:
         t0_ns = self._t_ns
@@ -694,7 +835,7 @@ class Localizer:
         for i in range(n_sub):
             t_next = t0_ns + (total_ns * (i + 1)) // n_sub
             dt = _dt_s(t_next - t)
-            s_lo, s_hi = div_pos(*mul(u1[0], u1[1], dt[0], dt[1]), p.tile_size_m)
+            s_lo, s_hi = div_posiv(*mul(u1[0], u1[1], dt[0], dt[1]), *self._L)
             w_lo, w_hi = mul(u2[0], u2[1], dt[0], dt[1])
             slip = self._slip(dt[1])
             boxes = [predict_box(b, s_lo, s_hi, w_lo, w_hi, slip) for b in boxes]
@@ -708,8 +849,8 @@ class Localizer:
         while spans and spans[0][1] < horizon:
             spans.popleft()
 
-    def _span_inputs(self, since_ns: int) -> tuple[Interval, Interval]:
-        """Hull of the inputs integrated over [since_ns, now] as (speed [u1], heading change [w])."""
+    def _span_rates(self, since_ns: int) -> tuple[Interval, Interval]:
+        """Hull of the inputs integrated over [since_ns, now]: (speed [u1], turn rate [u2])."""
         u1_lo = u2_lo = _INF
         u1_hi = u2_hi = -_INF
         covered = False
@@ -723,8 +864,7 @@ class Localizer:
                 break
         if not covered:
             (u1_lo, u1_hi), (u2_lo, u2_hi) = self._apriori()
-        t_s = _dt_s(self._t_ns - since_ns)  # type: ignore[operator]
-        return (u1_lo, u1_hi), mul(u2_lo, u2_hi, t_s[0], t_s[1])
+        return (u1_lo, u1_hi), (u2_lo, u2_hi)
 
     def _reduce(self) -> None:
         """Drop dominated boxes, absorb near-duplicates, merge equal-trust overlaps, cap the count."""

@@ -96,6 +96,9 @@ def small_config(**extra: str) -> Config:
         "camera.height=240",
         "camera.px_per_tile=80",
         "robot.initial_pose=[0.5, 0.4, 0.3]",
+        # The plant stamps each frame at its exposure: no latency to allow for.
+        "camera.latency_s=0",
+        "camera.latency_tol_s=0",
     ]
     return load_config(overrides=sets + [f"{k}={v}" for k, v in extra.items()])
 
