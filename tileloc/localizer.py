@@ -423,7 +423,11 @@ class Localizer:
         if self._compass_aside:
             t_lo = _nextafter(_nextafter(heading_rad - b, -_INF) + w[0], -_INF)
             t_hi = _nextafter(_nextafter(heading_rad + b, _INF) + w[1], _INF)
-            if any(contract_heading(bx, t_lo, t_hi) is not None for bx in self._boxes):
+            # Against the best-supported boxes: a fall-back kept by the q-relaxation (the set before
+            # a re-lock, say) may agree with the very compass that misled it.
+            top = min(m.bit_count() for m in self._masks)
+            best = [bx for bx, m in zip(self._boxes, self._masks, strict=True) if m.bit_count() == top]
+            if any(contract_heading(bx, t_lo, t_hi) is not None for bx in best):
                 self._compass_agree += 1
                 if self._compass_agree >= p.compass_trust_after:
                     self._compass_aside = False
@@ -565,6 +569,10 @@ class Localizer:
         if self._lost and n_pieces > 0:
             self._lost = False
             self.counters.relocks += 1
+            # Re-locked from the view and the compass's quadrant: the compass's own bound is not
+            # trusted until it agrees with the re-locked set again (it may be why the set was lost).
+            self._compass_aside = True
+            self._compass_agree = 0
         self._boxes, self._masks = new_boxes, new_masks
         if len(new_boxes) > 1:
             self._reduce()
