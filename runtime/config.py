@@ -263,12 +263,20 @@ WorldTilesConfig = _mirror(
         # Each grout line displaced off the ideal lattice by a random offset up to this (per line, seeded).
         ("line_offset_m", NonNeg, 0.0),
         # Grout width varies per line by up to this fraction of tiles.grout_m.
-        ("grout_width_var", Prob, 0.0),
+        ("grout_var", Annotated[float, msgspec.Meta(ge=0, lt=1)], 0.0),
         # A major (wider) grout line every N tiles (0: none), this wide.
         ("major_every", Annotated[int, msgspec.Meta(ge=0)], 0),
         ("major_grout_m", NonNeg, 0.0),
+        # One line (line 0 of x) laid this far off, on top of line_offset_m (a row laid shifted).
+        ("shifted_line_m", float, 0.0),
         # The floor's texture is this coarse (m per texel): lines snap to it (0: fine).
         ("texel_m", NonNeg, 0.0),
+        # A lamp's reflection: a spot of this relative peak brightness, σ specular_radius_m, centred
+        # specular_offset_m (forward, left) from the point under the camera. Gradient and
+        # vignetting: sim.camera.*.
+        ("specular", NonNeg, 0.0),
+        ("specular_radius_m", Pos, 0.05),
+        ("specular_offset_m", tuple[float, float], (0.0, 0.0)),
     ],
     "The floor the simulator renders: tiles.* unless set here, plus how it differs from a lattice.",
 )
@@ -288,8 +296,6 @@ WorldCameraConfig = _mirror(
         # A scale step at this time (s since the start; 0: none) by scale_step (a fraction).
         ("scale_step_at_s", NonNeg, 0.0),
         ("scale_step", Annotated[float, msgspec.Meta(gt=-0.5, lt=0.5)], 0.0),
-        # A specular spot (a ceiling light's reflection): relative brightness added at its centre.
-        ("specular", NonNeg, 0.0),
     ],
     "The camera the simulator films with: camera.* unless set here, plus late frames and drift.",
 )

@@ -24,8 +24,8 @@ from tileloc.vision import CameraModel
 
 
 def floor_spec(config: Config) -> FloorSpec:
-    """The floor the sim lays, from tiles.* (the world's own keys, when there are any, go here)."""
-    t = config.tiles
+    """The floor the sim lays: world.tiles.* (each defaulting to tiles.*) and its imperfections."""
+    t, w, s = world_config(config).tiles, config.world.tiles, config.sim.camera
     if not 0.0 < t.grout_m / t.size_m < 0.5:
         raise ValueError(f"tiles.grout_m={t.grout_m} must be in (0, tiles.size_m/2) for the sim floor")
     return FloorSpec(
@@ -35,6 +35,17 @@ def floor_spec(config: Config) -> FloorSpec:
         texture=t.texture,
         stains=t.stains,
         seed=config.sim.seed,
+        line_offset_m=w.line_offset_m,
+        grout_var=w.grout_var,
+        major_every=w.major_every,
+        major_grout_m=w.major_grout_m,
+        shifted_line_m=w.shifted_line_m,
+        texel_m=w.texel_m,
+        vignetting=s.vignetting,
+        gradient=s.gradient,
+        specular=w.specular,
+        specular_radius_m=w.specular_radius_m,
+        specular_offset_m=w.specular_offset_m,
     )
 
 
@@ -75,8 +86,12 @@ class SimCamera:
         self.size_m = config.tiles.size_m
         self.model = camera_model(config)
         self._models: dict[int, CameraModel] = {}
-        self.floor = floor_model(config)
-        self.effects = base_effects(config)
+        self.floor_spec = floor_spec(config)
+        self.floor = self.floor_spec.model()
+        c = config.camera
+        self.effects = self.floor_spec.lighting(
+            base_effects(config), c.px_per_tile / self.size_m, c.mount_yaw_rad
+        )
         self.exposure_time_s = config.sim.camera.exposure_time_s
         self.renderer: FloorRenderer = renderer_for(self.model, self.floor)
         self._rng = rng
