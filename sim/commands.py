@@ -96,6 +96,11 @@ def _run_sim(args: argparse.Namespace) -> int:
     names, notes = node_set(config)
     for note in notes:
         print(f"tileloc sim: {note}", file=sys.stderr)
+    from tileloc.sim.model_check import outside_model
+
+    outside = outside_model(config)
+    for note in outside:
+        print(f"tileloc sim: the world is outside the model: {note}", file=sys.stderr)
     progress = None if args.quiet else print_progress
     rec_kwargs: dict[str, Any] = {
         "image_every": args.record_images_every,
@@ -107,6 +112,13 @@ def _run_sim(args: argparse.Namespace) -> int:
         figures: dict[str, Any] = ev.metrics(log)
         figures["real_time_factor"] = round(result.real_time_factor, 2)
         figures["nodes"] = ",".join(result.nodes)
+        loc = result.health.get("localizer")
+        if loc is not None:
+            # What the robot itself says about the model (health), beside what the truth says.
+            figures["localizer_status"] = loc.status
+            for key in ("model_mismatch", "model_mismatch_last", "compass_bias_rad", "compass", "period_m"):
+                if key in loc.detail:
+                    figures[key] = loc.detail[key]
     else:
         # Real time is interactive: without --duration it runs until Ctrl-C.
         rc = run_realtime(
@@ -127,6 +139,7 @@ def _run_sim(args: argparse.Namespace) -> int:
         figures["nodes"] = ",".join(names)
     figures["scenario"] = config.sim.scenario
     figures["seed"] = config.sim.seed
+    figures["world_outside_model"] = outside
     print(json.dumps(figures) if args.json else ev.format_table(figures))
     return 0
 
