@@ -19,7 +19,12 @@ mm in the figures):
   the sim clock, ~0. `delivery_latency_ms_*` adds the hop to the recorder: `log_time_ns − image_stamp_ns`;
 - `tracking_rms_mm`/`tracking_max_mm`: setpoint against the truth at the setpoint's stamp, once the
   path has run `tracking_settle_s` (path time: the drive onto the path is not scored), by
-  `tileloc.control.tracking_stats`.
+  `tileloc.control.tracking_stats`;
+- `median_width_within_1m_mm`: the median width over the estimates whose true position is within
+  1 m of the floor's origin, and `width_by_distance_mm`: the median width per 0.5 m of distance
+  from the origin (key: the bin's lower edge in m). The period is known to ± tiles.size_tol_m, so
+  the metric set widens by 2·d·size_tol_m at d tiles: this shows that growth.
+The truth is the simulator's world (world.*, in metres), not what the robot's config believes.
 """
 
 from __future__ import annotations
@@ -57,7 +62,9 @@ METRIC_KEYS = (
     "delivery_latency_ms_p99",
     "tracking_rms_mm",
     "tracking_max_mm",
+    "median_width_within_1m_mm",
 )
+WIDTH_BIN_M = 0.5
 
 
 @dataclass
@@ -220,6 +227,14 @@ def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str,
         out["rms_error_mm"] = _rms(err[ok])
         out["max_error_mm"] = _max(err[ok])
         out["rms_heading_error_deg"] = _rms(herr[ok])
+        dist = np.hypot(tx, ty)
+        near = ok & (dist <= 1.0)
+        out["median_width_within_1m_mm"] = _pct(widths[near], 50)
+        bins = np.floor(dist / WIDTH_BIN_M).astype(int)
+        out["width_by_distance_mm"] = {
+            f"{b * WIDTH_BIN_M:g}": round(float(np.median(widths[ok & (bins == b)])), 3)
+            for b in sorted(set(bins[ok].tolist()))
+        }
         out["lost_fraction"] = float(lost.mean())
         out["longest_lost_s"] = _longest_run_s(stamps[idx], lost)
         if log.estimate_log_ns:
@@ -278,8 +293,10 @@ def format_table(figures: dict[str, Any]) -> str:
 
 
 # -- plot ---------------------------------------------------------------------------------------
-def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)) -> None:
-    """Path (truth, estimates, boxes) above, position error / width / dead reckoning over time below.
+def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1600)) -> None:
+    """Path (truth, estimates, boxes) above, position error / width over time below, and at the
+    bottom the width against the true distance from the floor's origin (the period's tolerance
+    makes it grow: 2·d·size_tol_m at d tiles).
 
     Drawn with OpenCV (no plotting library is a dependency of the project).
     """
@@ -288,7 +305,8 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
     w, h = size_px
     img = np.full((h, w, 3), 255, np.uint8)
     track = TruthTrack(log.truth)
-    top_h = int(h * 0.6)
+    top_h = int(h * 0.55)
+    mid_h = top_h + int(h * 0.225)
     if len(track):
         top = img[:top_h]  # a view: drawing is clipped to the upper panel
         # Framed on the truth: a lost estimate's far-away boxes must not shrink the path to a dot.
@@ -329,7 +347,7 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
             err = np.hypot(np.array([e.x_m for e in sel]) - tx, np.array([e.y_m for e in sel]) - ty) * 1e3
             wid = np.array([max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) for e in sel]) * 1e3
             t_s = (stamps[cov] - stamps[cov][0]) / 1e9
-            y_top, y_bot = top_h + 30, h - 30
+            y_top, y_bot = top_h + 30, mid_h - 20
             vmax = max(float(np.percentile(np.concatenate([err, wid]), 99)), 1e-3) * 1.2
             tmax = max(float(t_s[-1]), 1e-3)
 
@@ -352,5 +370,34 @@ def plot(log: Log, out_path: str | Path, size_px: tuple[int, int] = (1200, 1400)
                 1,
                 cv2.LINE_AA,
             )
+            ok = np.array([e.status != "lost" for e in sel])
+            dist = np.hypot(tx, ty)
+            if ok.any():
+                d_top, d_bot = mid_h + 30, h - 30
+                dmax = max(float(dist.max()), 1e-3)
+                wmax = max(float(np.percentile(wid[ok], 99)), 1e-3) * 1.2
+                cv2.rectangle(img, (20, d_top), (w - 20, d_bot), (180, 180, 180), 1)
+                for d, v in zip(
+                    dist[ok][:: max(1, int(ok.sum()) // 4000)],
+                    wid[ok][:: max(1, int(ok.sum()) // 4000)],
+                    strict=True,
+                ):
+                    cv2.circle(
+                        img,
+                        (int(20 + d / dmax * (w - 40)), int(d_bot - min(v / wmax, 1.0) * (d_bot - d_top))),
+                        1,
+                        (0, 120, 0),
+                        -1,
+                    )
+                cv2.putText(
+                    img,
+                    f"hull width (mm, full scale {wmax:.3g}) against the true distance from the origin (0-{dmax:.2f} m)",
+                    (20, d_top - 8),
+                    cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5,
+                    (0, 0, 0),
+                    1,
+                    cv2.LINE_AA,
+                )
     if not cv2.imwrite(str(out_path), img):
         raise OSError(f"could not write {out_path}")
