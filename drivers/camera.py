@@ -5,9 +5,13 @@ Publishes grey mono8 frames on `camera/image`. Why it is built this way:
   finished frame comes back to the event loop to be published, so the runtime's counters are
   touched from one thread only. The node therefore runs in the real-time runtime only (the fast
   simulator renders `camera/image` itself).
-- The stamp is taken right after `grab()` returns, before the (slow) decode in `retrieve()`:
-  that is the closest the host gets to the exposure time, and it is what the localizer aligns with
-  odometry and compass.
+- The stamp: the V4L2 buffer timestamp where the backend gives it (OpenCV's V4L2 backend reports
+  it as CAP_PROP_POS_MSEC, on CLOCK_MONOTONIC: the kernel's time of the frame's capture, before
+  USB transfer, queueing and our wake-up), carried into the runtime's clock by its age on the
+  monotonic clock at grab. Else (another backend, a file, an implausible value) the stamp is taken
+  right after `grab()` returns, before the (slow) decode in `retrieve()`. Either way the localizer
+  places the view at stamp − camera.latency_s ± camera.latency_tol_s; which one stamped is in
+  health detail `stamp` ("v4l2-buffer" or "grab").
 - The device can vanish (USB unplugged, a file source ends): after a few failed reads the capture
   is released and reopened with exponential backoff; health status says "no-device" meanwhile.
 - Frame drops are inferred from the gaps between grabs: a gap of k frame periods (k ≥ 1.5) means
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import threading
 import time
 from typing import Any
@@ -37,6 +42,30 @@ NS = 1_000_000_000
 BACKOFF_MIN_S = 0.1
 BACKOFF_MAX_S = 5.0
 FAILURES_BEFORE_REOPEN = 3
+#: A V4L2 buffer older than this at grab is not this frame's (or not a monotonic stamp): grab time.
+MAX_BUFFER_AGE_NS = 500_000_000
+
+
+def buffer_stamp_ns(cap: Any, grab_stamp_ns: int, grab_monotonic_ns: int) -> int | None:
+    """The frame's V4L2 buffer time on the runtime's clock, or None where the backend gives none.
+
+    OpenCV's V4L2 backend returns the dequeued buffer's timestamp (CLOCK_MONOTONIC, ms) as
+    CAP_PROP_POS_MSEC; other backends return a playback position there, so only V4L2 counts. The
+    buffer's age on the monotonic clock at grab is subtracted from the grab stamp, so the runtime's
+    clock (wall or simulated) need not be the monotonic one.
+    """
+    try:
+        if cap.getBackendName() != "V4L2":
+            return None
+        ms = float(cap.get(cv2.CAP_PROP_POS_MSEC))
+    except (cv2.error, AttributeError, TypeError, ValueError):
+        return None
+    if not math.isfinite(ms) or ms <= 0:
+        return None
+    age_ns = grab_monotonic_ns - int(ms * 1e6)
+    if not 0 <= age_ns <= MAX_BUFFER_AGE_NS:
+        return None
+    return grab_stamp_ns - age_ns
 
 
 def open_capture(device: str) -> cv2.VideoCapture:
@@ -120,8 +149,12 @@ class CameraNode(Node):
         assert self.cap is not None
         ok = self.cap.grab()
         stamp = self.ctx.now_ns()
+        mono = time.monotonic_ns()
         frame = None
         if ok:
+            buffer = buffer_stamp_ns(self.cap, stamp, mono)
+            self.ctx.set_detail("stamp", "grab" if buffer is None else "v4l2-buffer")
+            stamp = stamp if buffer is None else buffer
             ok, frame = self.cap.retrieve()
         if not ok or frame is None or frame.size == 0:
             self.failures += 1
