@@ -1,47 +1,14 @@
-"""Payloads for tests: a valid example message per key, and hypothesis strategies for garbage."""
+"""Payloads for tests: a valid example message per key (the fault suite's), and hypothesis strategies
+for garbage."""
 
 from __future__ import annotations
 
 import msgspec
-import numpy as np
 from hypothesis import strategies as st
 
 from tileloc.runtime import messages as m
 from tileloc.runtime.keys import message_type
-
-
-def example(path: str, stamp_ns: int):
-    """A valid message for each key type, for the good-after-garbage check."""
-    t = message_type(path)
-    box = ((0.0, 0.1), (0.0, 0.1), (0.0, 0.1))
-    samples = {
-        m.Compass: lambda: m.Compass(stamp_ns=stamp_ns, heading_rad=0.1, accuracy_rad=0.02),
-        m.Odometry: lambda: m.Odometry(
-            stamp_ns=stamp_ns, v_left_m_s=0.1, v_right_m_s=0.1, speed_m_s=0.1, turn_rate_rad_s=0.0
-        ),
-        m.WheelCommand: lambda: m.WheelCommand(stamp_ns=stamp_ns, left_m_s=0.1, right_m_s=0.1),
-        m.Estop: lambda: m.Estop(stamp_ns=stamp_ns, stop=False),
-        m.Observation: lambda: m.Observation(
-            stamp_ns=stamp_ns, image_stamp_ns=stamp_ns, y=(0.0, 0.0, 0.0), bound=(0.01, 0.01, 0.01)
-        ),
-        m.Estimate: lambda: m.Estimate(
-            stamp_ns=stamp_ns,
-            status="tracking",
-            hypotheses=[m.Hypothesis(box=box, support=1)],
-            hull=box,
-            x_m=0.05,
-            y_m=0.05,
-            heading_rad=0.05,
-        ),
-        m.Setpoint: lambda: m.Setpoint(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0, speed_m_s=0, t_s=0),
-        m.Truth: lambda: m.Truth(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0),
-        m.Health: lambda: m.Health(stamp_ns=stamp_ns, node="x"),
-        m.Image: lambda: m.Image(
-            m.ImageHeader(stamp_ns=stamp_ns, width=64, height=48), np.full((48, 64), 128, np.uint8)
-        ),
-    }
-    return samples[t]()
-
+from tileloc.sim.faults.examples import example  # one source with `tileloc faults`
 
 ALPHABET = "abcxyz_é\u2603"  # a fixed alphabet: st.text() builds a Unicode charmap, seconds per process
 json_scalars = (

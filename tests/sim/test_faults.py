@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import pytest
 
 from tileloc.runtime.messages import Estimate, Hypothesis, Truth
 from tileloc.sim import eval as ev
-from tileloc.sim.faults import NS, QUICK, run_suite, score
+from tileloc.sim.faults import NS, SCENARIOS, ScenarioResult, quick_names, run_suite, scenario_names, score
+from tileloc.sim.faults.examples import example_fields
+from tileloc.sim.faults.table import FAMILIES
 
 
 def _est(t_ns: int, status: str, half_m: float, x_m: float = 0.0) -> Estimate:
@@ -42,29 +45,67 @@ def test_score_recovery_lost_time_and_silent_errors() -> None:
     assert sc.statuses_in_fault == {"ambiguous", "tracking"}
 
 
+def test_one_table_holds_every_family_and_scenario_once() -> None:
+    names = scenario_names()
+    assert len(names) == len(set(names)) == len(SCENARIOS)
+    assert {e.family for e in SCENARIOS.values()} == set(FAMILIES)
+    quick = quick_names()
+    assert quick and set(quick) < set(names)
+    # The scenarios the issue names by family are registered under them.
+    family = {n: e.family for n, e in SCENARIOS.items()}
+    assert family["frozen_frame"] == "camera" and family["can_silence"] == "can"
+    assert family["zenoh_router_restart"] == "zenoh" and family["process_crashes"] == "processes"
+    assert family["clock_step_back"] == "clock" and family["compass_bias_step"] == "odometry"
+
+
+def test_results_are_keyword_only() -> None:
+    with pytest.raises(TypeError):
+        ScenarioResult("x", True)  # type: ignore[misc]
+    r = ScenarioResult.broken("x", ["nothing ran"])
+    assert not r.survived and r.failures == ["nothing ran"] and r.as_dict()["figures"] == {}
+
+
+def test_fuzz_starts_from_the_shared_valid_examples() -> None:
+    from payloads import example
+
+    from tileloc.runtime.messages import decode, encode
+
+    for path in ("sensors/compass", "sensors/odometry", "cmd/wheels", "state/estimate"):
+        good = msgspec.json.encode(example_fields(path))
+        assert good == encode(example(path, 1))[0]
+        decode(good, type(example(path, 1)))  # valid: the mutations start from a message that decodes
+
+
 @pytest.fixture(scope="module")
 def report() -> dict:
     return run_suite(quick=True)
 
 
+RESULT_KEYS = {
+    "name", "survived", "family", "enclosure_rate", "max_time_lost_s", "recovery_time_s", "messages_rejected",
+    "peak_memory_mb", "assumptions_hold", "failures", "scored", "excluded", "silently_wrong",
+    "statuses_in_fault", "rejected_by", "figures", "note",
+}  # fmt: skip
+
+
 def test_quick_suite_runs_every_class(report: dict) -> None:
     names = [s["name"] for s in report["scenarios"]]
-    assert names == list(QUICK)
-    keys = {"name", "survived", "enclosure_rate", "max_time_lost_s", "recovery_time_s", "messages_rejected",
-            "peak_memory_mb", "assumptions_hold", "note"}  # fmt: skip
-    assert all(set(s) == keys for s in report["scenarios"])
+    assert names == quick_names()
+    assert all(set(s) == RESULT_KEYS for s in report["scenarios"])
+    assert {s["family"] for s in report["scenarios"]} == set(FAMILIES)  # every family in the quick set
 
 
 def test_every_quick_scenario_survived(report: dict) -> None:
-    failed = {s["name"]: s["note"] for s in report["scenarios"] if not s["survived"]}
+    failed = {s["name"]: s["failures"] for s in report["scenarios"] if not s["survived"]}
     assert not failed
+    assert all(not s["failures"] and not s["silently_wrong"] and s["scored"] > 0 for s in report["scenarios"])
     assert report["all_survived"]
 
 
 def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None:
     for s in report["scenarios"]:
         if s["assumptions_hold"]:
-            assert s["enclosure_rate"] == 1.0, s
+            assert s["enclosure_rate"] == 1.0 and s["excluded"] == 0, s
             if s["recovery_time_s"] is not None:
                 assert s["recovery_time_s"] <= 1.0, s
     by = {s["name"]: s for s in report["scenarios"]}
@@ -84,22 +125,45 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
 
 
+def test_each_fault_shows_in_a_status_or_counter(report: dict) -> None:
+    by = {s["name"]: s for s in report["scenarios"]}
+    blackout = by["camera_blackout_1s"]["figures"]
+    assert blackout["fault_shown"] and blackout["width_at_fault_end_mm"] > blackout["width_at_fault_start_mm"]
+    assert by["frozen_frame"]["figures"]["localizer_counters"]["image_frozen"] > 0
+    assert by["clock_step_back"]["figures"]["localizer_counters"]["clock_steps"] >= 1
+    silence = by["can_silence"]["figures"]
+    assert {"degraded", "bus-down"} & set(silence["can_statuses_in_fault"]) and silence[
+        "can_status_after"
+    ] == "ok"
+    assert silence["motor_samples_after_watchdog"] == 0  # the controllers' watchdog stopped the motors
+    assert (
+        by["zenoh_router_restart"]["figures"]["gaps_after"]
+        == by["zenoh_router_restart"]["figures"]["gaps_before"]
+    )
+    assert by["zenoh_link_loss"]["figures"]["estimates_backwards"] == 0
+
+
 def test_rejections_are_counted(report: dict) -> None:
     by = {s["name"]: s for s in report["scenarios"]}
-    assert "image_frozen" in by["frozen_frame"]["note"]
+    assert by["frozen_frame"]["rejected_by"]["localizer.image_frozen"] > 0
     assert by["garbage_frames"]["messages_rejected"] > 0
-    assert by["fuzz_every_key"]["messages_rejected"] >= 1000
-    assert "NOT counted" not in by["fuzz_every_key"]["note"]
+    fuzz = by["fuzz_every_key"]
+    assert fuzz["messages_rejected"] >= 1000 and fuzz["figures"]["payloads_injected"] >= 1000
+    assert fuzz["figures"]["uncounted"] == [] and fuzz["figures"]["handler_errors"] == {}
+    burst = by["command_burst"]["figures"]
+    assert burst["commands_dropped"] > 0
+    assert burst["commands_received"] + burst["commands_dropped"] >= 0.9 * burst["commands_sent"]
 
 
 def test_a_crashed_localizer_is_restarted_and_resumes() -> None:
-    # Not in the quick set (sim/faults.py QUICK: its re-lock depends on zenoh-ext delivering the
+    # Not in the quick set (sim/faults/processes.py: its re-lock depends on zenoh-ext delivering the
     # driver's history first); restart, resume, enclosure and bounded memory always hold.
-    from tileloc.sim.faults import run_suite
-
     (crash,) = run_suite(["process_crashes"], quick=True)["scenarios"]
-    assert "resumed 1x" in crash["note"] or "resumed 2x" in crash["note"]
-    assert crash["enclosure_rate"] == 1.0
+    assert crash["family"] == "processes"
+    assert crash["figures"]["killed"] == ["localizer"]
+    assert crash["figures"]["restarts"]["localizer"] >= 1
+    assert crash["figures"]["localizer_resumed"] >= 1
+    assert crash["enclosure_rate"] == 1.0 and crash["silently_wrong"] == 0
     mem = crash["peak_memory_mb"]
     assert isinstance(mem, dict) and {"localizer", "can"} <= set(mem)
     assert all(0 < v < 2048 and math.isfinite(v) for v in mem.values())
