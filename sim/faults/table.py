@@ -18,7 +18,7 @@ from typing import Any, Protocol
 from tileloc.sim.faults.score import ScenarioResult
 
 # Built-in families, in the order the suite runs them.
-FAMILIES = ("camera", "odometry", "clock", "can", "fuzz", "zenoh", "processes")
+FAMILIES = ("camera", "odometry", "clock", "can", "fuzz", "zenoh", "processes", "world")
 ENTRY_POINT_GROUP = "tileloc.faults"
 
 
