@@ -149,7 +149,7 @@ class LocalizerParams:
     compass_trust_after: int = 50
     #: Compass bias, estimated against the set's heading while that is narrower than this (the
     #: vision's work, not the compass's), as a running mean with this gain per fix.
-    bias_heading_width_rad: float = 0.02
+    bias_heading_width_rad: float = 0.05
     bias_gain: float = 0.02
     #: model_mismatch: fraction of flagged frames over this many recent frames.
     mismatch_window: int = 30
@@ -469,9 +469,12 @@ class Localizer:
         """Running mean of (compass − set heading) while the set's heading is the vision's (narrow)."""
         if self._lost or self._n_obs == 0 or not self._boxes:
             return
-        best = self._boxes[0]
+        # The best-supported boxes: the q-relaxation's fall-backs (skipping a view) are wider.
+        top = min(m.bit_count() for m in self._masks)
+        boxes = [bx for bx, m in zip(self._boxes, self._masks, strict=True) if m.bit_count() == top]
+        best = boxes[0]
         lo, hi = best[4], best[5]
-        for bx in self._boxes[1:]:
+        for bx in boxes[1:]:
             a = align_heading(best, bx)
             lo, hi = min(lo, a[4]), max(hi, a[5])
         if hi - lo > self.params.bias_heading_width_rad:

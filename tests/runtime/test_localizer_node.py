@@ -181,3 +181,83 @@ def test_frame_timing_splits_latency_into_arrival_and_handling() -> None:
         "frame_handling_ms_p99": 3.0,
     }
     assert timing.published(12345, 0) is None  # never arrived: nothing to say
+
+
+# -- the world is not the model (issue 19) -----------------------------------------------------------
+class WorldPlant(CirclePlant):
+    """CirclePlant on a world that differs from the config: its own tile period, frames exposed
+    `lag_ticks` ticks (20 ms each) before their stamp, and a compass bias."""
+
+    world_L_m: float | None = None
+    lag_ticks = 0
+    compass_bias_rad = 0.0
+
+    def start(self) -> None:
+        super().start()
+        self.history: list[tuple[float, float, float]] = []
+
+    def tick(self) -> None:
+        dt = 1 / self.tick_hz
+        self.h += self.w * dt / 2
+        self.x_m += self.v * math.cos(self.h) * dt
+        self.y_m += self.v * math.sin(self.h) * dt
+        self.h += self.w * dt / 2
+        now = self.ctx.now_ns()
+        self.truth.append((now, self.x_m, self.y_m, self.h))
+        self.history.append((self.x_m, self.y_m, self.h))
+        u = self.rng.uniform
+        heading = math.remainder(self.h + self.compass_bias_rad + u(-0.005, 0.005), math.tau)
+        self.ctx.publish("sensors/compass", m.Compass(stamp_ns=now, heading_rad=heading, accuracy_rad=0.01))
+        v = self.v + u(-0.005, 0.005)
+        self.ctx.publish(
+            "sensors/odometry",
+            m.Odometry(stamp_ns=now, v_left_m_s=v, v_right_m_s=v, speed_m_s=v, turn_rate_rad_s=self.w),
+        )
+        self.n += 1
+        if self.n % 5 == 0 and len(self.history) > self.lag_ticks:
+            L = self.world_L_m or self.config.tiles.size_m
+            x, y, h = self.history[-1 - self.lag_ticks]  # what the camera saw when it exposed
+            img = render((x / L, y / L, h), self.cam, self.floor, Effects(noise_sigma=3.0), self.rng)
+            header = m.ImageHeader(stamp_ns=now, width=img.shape[1], height=img.shape[0])
+            self.ctx.publish("camera/image", m.Image(header, img))
+
+
+def enclosure(estimates: list[m.Estimate], truth: dict) -> float:
+    return float(np.mean([contains(e, *truth[e.stamp_ns]) for e in estimates if e.stamp_ns in truth]))
+
+
+def test_late_frames_are_enclosed_when_the_latency_is_configured() -> None:
+    class Late(WorldPlant):
+        lag_ticks = 3  # exposed 60 ms before the stamp
+
+    est, truth, _ = run(
+        small_config(**{"camera.latency_s": "0.06", "camera.latency_tol_s": "0.01"}), 6.0, Late
+    )
+    assert enclosure(est, truth) == 1.0
+    assert all(e.status != "lost" for e in est)
+    # Believed on time, the same frames put the set 12 mm behind the robot.
+    est0, truth0, _ = run(small_config(), 6.0, Late)
+    assert enclosure(est0, truth0) < 0.9
+
+
+def test_a_period_off_the_config_within_its_tolerance_keeps_the_metric_set() -> None:
+    class Longer(WorldPlant):
+        world_L_m = 0.166 * 1.005  # 0.83 mm a tile
+
+    est, truth, _ = run(small_config(**{"tiles.size_tol_m": "0.001"}), 8.0, Longer)
+    assert enclosure(est, truth) == 1.0
+    assert est[-1].period_m == pytest.approx((0.165, 0.167))
+
+
+def test_health_shows_the_compass_bias_and_a_biased_compass_is_not_followed() -> None:
+    class Biased(WorldPlant):
+        compass_bias_rad = 0.2
+
+    est, truth, loc = run(small_config(), 8.0, Biased)
+    assert enclosure(est, truth) == 1.0 and all(e.status != "lost" for e in est)
+    assert loc.detail["compass_bias_rad"] == pytest.approx(0.2, abs=0.01)
+    assert est[-1].compass_bias_rad == pytest.approx(0.2, abs=0.01)
+    # With the old narrow bound the compass is set aside, and the vision keeps the heading.
+    est2, truth2, loc2 = run(small_config(**{"compass.bound_rad": "0.02"}), 8.0, Biased)
+    assert enclosure(est2, truth2) == 1.0 and all(e.status != "lost" for e in est2)
+    assert loc2.detail["compass"] == "set aside"
