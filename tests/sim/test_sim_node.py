@@ -9,10 +9,13 @@ from tileloc.sim.run import build_lockstep, private_virtual_bus
 from tileloc.sim.scenario import sim_config
 
 NS = 1_000_000_000
+# Frames delivered at their exposure (world.camera.latency_s mirrors camera.latency_s): these tests
+# are about the cadence itself; late frames are tests/sim/test_world.py's.
+ON_TIME = ["camera.latency_s=0"]
 
 
 def _collect(names: list[str], sets: list[str], seconds: float = 1.0) -> dict[str, list[tuple[int, Any]]]:
-    config = private_virtual_bus(sim_config("default", overrides=["camera.noise_std=0", *sets]))
+    config = private_virtual_bus(sim_config("default", overrides=["camera.noise_std=0", *ON_TIME, *sets]))
     ls, _ = build_lockstep(config, names)
     seen: dict[str, list[tuple[int, Any]]] = {}
     ls.tap(lambda path, msg, _p, _e, t: seen.setdefault(path, []).append((t, msg)))
@@ -52,7 +55,7 @@ def test_can_mode_sensors_come_from_the_driver_and_commands_reach_the_wheels() -
 
 
 def test_real_time_drops_frames_it_is_too_late_for() -> None:
-    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct", *ON_TIME]))
     ls, hosts = build_lockstep(config, ["sim"])
     node = hosts["sim"].node
     period = round(NS / 30)
@@ -67,7 +70,7 @@ def test_real_time_drops_frames_it_is_too_late_for() -> None:
 
 def test_frame_rendered_ahead_is_used_only_if_no_command_came_between() -> None:
     config = private_virtual_bus(
-        sim_config("default", overrides=["sim.sensors=direct", "camera.noise_std=0"])
+        sim_config("default", overrides=["sim.sensors=direct", "camera.noise_std=0", *ON_TIME])
     )
     ls, hosts = build_lockstep(config, ["sim"])
     node, host = hosts["sim"].node, hosts["sim"]
@@ -96,7 +99,7 @@ def test_a_frame_goes_out_before_the_other_events_of_its_instant() -> None:
     # Every third frame (30 fps) falls on the 100 Hz odometry's and 50 Hz compass's grid: there the
     # frame is published first, so that in real time it does not wait behind them.
     seen: list[tuple[int, str]] = []
-    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct", *ON_TIME]))
     ls, _ = build_lockstep(config, ["sim"])
     ls.tap(lambda path, _m, _p, _e, t: seen.append((t, path)))
     ls.run_for(0.2)
@@ -111,7 +114,7 @@ def test_real_time_sleep_never_wakes_before_the_event() -> None:
     import asyncio
     import time
 
-    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct"]))
+    config = private_virtual_bus(sim_config("default", overrides=["sim.sensors=direct", *ON_TIME]))
     ls, hosts = build_lockstep(config, ["sim"])
     node = hosts["sim"].node
     node.ctx.now_ns = time.monotonic_ns  # type: ignore[method-assign]  # the runtime's clock, here
@@ -131,7 +134,7 @@ def test_real_time_sleep_never_wakes_before_the_event() -> None:
 def test_the_emulator_polls_half_a_period_off_the_frames() -> None:
     # A frame and a CAN poll due at the same instant ran side by side in real time: the emulator's
     # cadence is half a period out of step, so no poll ever falls on a frame's stamp.
-    config = private_virtual_bus(sim_config("default"))
+    config = private_virtual_bus(sim_config("default", overrides=ON_TIME))
     ls, hosts = build_lockstep(config, ["sim", "can"])
     node = hosts["sim"].node
     polls: list[int] = []
