@@ -59,17 +59,18 @@ for _fault in (
     ),
     FastFault(
         name="compass_bias_within_bound",
-        install=_compass_bias(0.01),
+        install=_compass_bias(0.2),
         fault_s=3.0,
         assumptions_hold=True,
-        about="compass bias step of 0.01 rad (inside compass.bound_rad 0.02 with 4σ of noise)",
+        about="compass bias step of 0.2 rad (inside the default compass.bound_rad 0.35: indoors, near steel)",
     ),
     FastFault(
         name="compass_bias_step",
-        install=_compass_bias(0.25),
+        install=_compass_bias(0.5),
         fault_s=3.0,
         assumptions_hold=False,
-        about="compass bias step of 0.25 rad, beyond compass.bound_rad: the heading constraint is wrong",
+        about="compass bias step of 0.5 rad, beyond compass.bound_rad 0.35: the localizer sets the compass "
+        "aside (compass_outlier) and keeps the vision's heading",
         recovery_limit_s=None,
         shows=localizer_shows("lost", "ambiguous", counters=("compass_outlier", "compass_lost")),
     ),
