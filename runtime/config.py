@@ -263,7 +263,7 @@ WorldTilesConfig = _mirror(
         # Each grout line displaced off the ideal lattice by a random offset up to this (per line, seeded).
         ("line_offset_m", NonNeg, 0.0),
         # Grout width varies per line by up to this fraction of tiles.grout_m.
-        ("grout_var", Annotated[float, msgspec.Meta(ge=0, lt=1)], 0.0),
+        ("grout_width_var", Annotated[float, msgspec.Meta(ge=0, lt=1)], 0.0),
         # A major (wider) grout line every N tiles (0: none), this wide.
         ("major_every", Annotated[int, msgspec.Meta(ge=0)], 0),
         ("major_grout_m", NonNeg, 0.0),

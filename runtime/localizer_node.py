@@ -126,7 +126,16 @@ class LocalizerNode(Node):
         super().__init__(config, ctx)
         self.size_m = config.tiles.size_m
         self.params = localizer_params(config)
-        self.observer = TileObserver(camera_model(config), method=config.camera.vision_method)
+        t = config.tiles
+        # The vision widens each bound by the line tolerance through its fit's worst-case gains
+        # (so the core's own line_tol_m stays 0, models.localizer_params) and flags frames outside
+        # the tolerances (quality["mismatch"]), which the core never contracts on.
+        self.observer = TileObserver(
+            camera_model(config),
+            method=config.camera.vision_method,
+            line_tol_tiles=t.line_tol_m / (t.size_m - t.size_tol_m),
+            scale_tol=config.camera.scale_tol,
+        )
         self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None
         self._resumed = False
         self.loc = self._initial()

@@ -36,7 +36,7 @@ def floor_spec(config: Config) -> FloorSpec:
         stains=t.stains,
         seed=config.sim.seed,
         line_offset_m=w.line_offset_m,
-        grout_var=w.grout_var,
+        grout_width_var=w.grout_width_var,
         major_every=w.major_every,
         major_grout_m=w.major_grout_m,
         shifted_line_m=w.shifted_line_m,

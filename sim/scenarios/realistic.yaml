@@ -9,7 +9,7 @@ world:
     # Laying error: each line up to 0.15 mm off, widths ±25 %, a major line every 4 tiles, drawn on
     # 0.6 mm texels (lines snap to them: up to 0.3 mm more). 0.45 mm in all, inside line_tol_m.
     line_offset_m: 0.00015
-    grout_var: 0.25
+    grout_width_var: 0.25
     major_every: 4
     major_grout_m: 0.006
     texel_m: 0.0006

@@ -261,3 +261,21 @@ def test_health_shows_the_compass_bias_and_a_biased_compass_is_not_followed() ->
     est2, truth2, loc2 = run(small_config(**{"compass.bound_rad": "0.02"}), 8.0, Biased)
     assert enclosure(est2, truth2) == 1.0 and all(e.status != "lost" for e in est2)
     assert loc2.detail["compass"] == "set aside"
+
+
+def test_frames_from_a_camera_off_its_scale_tolerance_are_a_model_mismatch_not_lost() -> None:
+    """The camera 12 % closer than configured (beyond camera.scale_tol 0.05): the vision flags every
+    frame, the localizer never contracts on them and says model_mismatch, not lost."""
+    from dataclasses import replace
+
+    class Closer(WorldPlant):
+        def start(self) -> None:
+            super().start()
+            self.cam = replace(self.cam, px_per_tile=self.cam.px_per_tile * 1.12)
+
+    est, truth, loc = run(small_config(), 3.0, Closer)
+    assert loc.detail["model_mismatch"] >= 0.9
+    assert loc.status == "model_mismatch"
+    assert enclosure(est, truth) == 1.0  # predicted over, so still guaranteed
+    assert all(e.counters["contractions"] == 0 for e in est)
+    assert loc.detail["observation_mismatch"] >= 25  # counted in health, one per flagged frame
