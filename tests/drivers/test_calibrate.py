@@ -65,3 +65,65 @@ def test_calibrate_without_a_grid_fails(tmp_path: Path, capsys: pytest.CaptureFi
     assert cv2.imwrite(str(blank), np.full((480, 640), 120, np.uint8))
     assert main(["calibrate", str(blank)]) == 1
     assert "no tile grid" in capsys.readouterr().err
+
+
+def _write_turning_run(path: Path, latency_s: float, seconds: float = 90.0) -> None:
+    """A real MCAP recording of a robot weaving: frames whose heading is the pose `latency_s` (± 10 ms
+    of jitter) before their stamp, odometry turn rates on time (3 % off in scale, noisy)."""
+    from tileloc.runtime import messages as m
+    from tileloc.runtime.recording import McapWriter
+
+    rng = np.random.default_rng(2)
+    dt = 0.001
+    t = np.arange(0.0, seconds, dt)
+    w = 0.3 * np.sin(2 * np.pi * t / 17) + 0.2 * np.sin(2 * np.pi * t / 2.9 + 1.0)
+    heading = np.cumsum(w) * dt
+    writer = McapWriter(path)
+    events: list[tuple[int, str, object]] = []
+    for k in range(int(seconds * 100)):
+        tk = k / 100
+        rate = 1.03 * float(np.interp(tk, t, w)) + float(rng.normal(0, 0.01))
+        odo = m.Odometry(
+            stamp_ns=int(tk * 1e9), v_left_m_s=0.1, v_right_m_s=0.1, speed_m_s=0.1, turn_rate_rad_s=rate
+        )
+        events.append((odo.stamp_ns, "sensors/odometry", odo))
+    for k in range(int((seconds - 1) * 30)):
+        exposure = 0.5 + k / 30
+        stamp = exposure + latency_s + float(rng.uniform(-0.01, 0.01))
+        h = float(np.interp(exposure, t, heading)) + float(rng.normal(0, 0.002))
+        y3 = (h + math.pi / 4) % (math.pi / 2) - math.pi / 4  # the vision's canonical heading
+        obs = m.Observation(
+            stamp_ns=int(stamp * 1e9),
+            image_stamp_ns=int(stamp * 1e9),
+            y=(0.1, 0.2, y3),
+            bound=(0.01, 0.01, 0.002),
+        )
+        events.append((obs.stamp_ns, "state/observation", obs))
+    for t_ns, key, msg in sorted(events, key=lambda e: e[0]):
+        payload, enc = m.encode(msg)
+        writer.write(f"tileloc/saturn/{key}", payload, enc, t_ns)
+    writer.close()
+
+
+def test_calibrate_latency_finds_the_cameras_latency_from_a_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run.mcap"
+    _write_turning_run(run, 0.047)
+    assert main(["calibrate", "--latency", str(run), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["latency_s"] == pytest.approx(0.047, abs=0.003)
+    assert out["turn_scale"] == pytest.approx(1 / 1.03, rel=0.02)
+
+
+def test_calibrate_latency_without_turns_or_data_says_why(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tileloc.runtime.recording import McapWriter
+
+    empty = tmp_path / "empty.mcap"
+    McapWriter(empty).close()
+    assert main(["calibrate", "--latency", str(empty)]) == 1
+    assert "too few observations" in capsys.readouterr().err
+    assert main(["calibrate", "--latency", str(tmp_path / "missing.mcap")]) == 2
+    assert main(["calibrate"]) == 2
