@@ -54,9 +54,10 @@ class TilesConfig(Section):
     # The period is known to ± this: a tape over N tiles gives (tape error) / N. 0.1 mm: a tape
     # read to ±1 mm over ten tiles. The metric set widens by 2·d·size_tol_m at d tiles from the origin.
     size_tol_m: NonNeg = 0.0001
-    # How far any grout line may lie off the ideal lattice (laying error): the observation's
-    # position bound grows by this.
-    line_tol_m: NonNeg = 0.0005
+    # How far any grout line may lie off the ideal lattice (laying error, texture pixels): the
+    # observation's position bound grows by this (through the vision's fit). 0.3 mm: rectified
+    # tiles laid with spacers; measure yours (docs/tolerances.md).
+    line_tol_m: NonNeg = 0.0003
     grout_m: NonNeg = 0.004
     grout_dark: bool = True
     texture: Literal["plain", "marble", "speckle"] = "marble"
@@ -76,7 +77,7 @@ class CameraConfig(Section):
     # (a few ms after the exposure) where the backend gives it, else at grab (30-100 ms late);
     # measure yours with `tileloc calibrate --latency run.mcap`.
     latency_s: NonNeg = 0.01
-    latency_tol_s: NonNeg = 0.005
+    latency_tol_s: NonNeg = 0.003
     noise_std: NonNeg = 3.0
     blur_px: NonNeg = 0.7
     # Pinhole intrinsics [fx, fy, cx, cy] in px and OpenCV distortion [k1, k2, p1, p2, k3];

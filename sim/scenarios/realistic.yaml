@@ -1,18 +1,18 @@
 # Every imperfection of a real floor and a real camera at once, each inside the model's default
-# tolerances (tiles.size_tol_m 0.1 mm, tiles.line_tol_m 0.5 mm, camera.scale_tol 5 %,
-# camera.latency_s 10 ± 5 ms, compass.bound_rad 0.35): the set must stay guaranteed (issue 19).
+# tolerances (tiles.size_tol_m 0.1 mm, tiles.line_tol_m 0.3 mm, camera.scale_tol 5 %,
+# camera.latency_s 10 ± 3 ms, compass.bound_rad 0.35): the set must stay guaranteed (issue 19).
 # What the world IS lives under world.*; what the robot believes stays at the defaults.
 world:
   tiles:
     # 0.08 mm longer than believed (a tape over ten tiles would not have told).
     size_m: 0.16608
-    # Laying error: each line up to 0.15 mm off, widths ±25 %, a major line every 4 tiles, drawn on
-    # 0.6 mm texels (lines snap to them: up to 0.3 mm more). 0.45 mm in all, inside line_tol_m.
-    line_offset_m: 0.00015
+    # Laying error: each line up to 0.1 mm off, widths ±25 %, a major line every 4 tiles, drawn on
+    # 0.3 mm texels (lines snap to them: up to 0.15 mm more). 0.25 mm in all, inside line_tol_m.
+    line_offset_m: 0.0001
     grout_width_var: 0.25
     major_every: 4
     major_grout_m: 0.006
-    texel_m: 0.0006
+    texel_m: 0.0003
     # A ceiling lamp's reflection a little ahead of the camera.
     specular: 0.25
     specular_radius_m: 0.08
@@ -23,9 +23,9 @@ world:
     px_per_tile: 121.8
     height_drift: 0.015
     height_drift_period_s: 120.0
-    # Frames delivered 10 ± 4 ms after their exposure (inside 10 ± 5 ms).
+    # Frames delivered 10 ± 2 ms after their exposure (inside 10 ± 3 ms).
     latency_s: 0.01
-    latency_jitter_s: 0.004
+    latency_jitter_s: 0.002
 compass:
   # Indoors, near steel: 0.1 rad off (inside bound_rad 0.35; the localizer estimates it).
   bias_rad: 0.1
