@@ -76,7 +76,9 @@ for _fault in (
         fault_s=6.0,
         assumptions_hold=False,
         about="tiles 0.5 % longer than configured (0.16683 m against 0.166 ± 0.0001): invisible to the "
-        "robot's sensors; the simulator's model check reports it, and near the origin the set covers it",
+        "robot's sensors (the camera at its calibrated height sees 0.5 % more px per tile, inside "
+        "scale_tol); only the simulator's model check reports it, and beyond a metre from the origin "
+        "the tracking set misses the truth: the known limit that tiles.size_tol_m exists for",
         overrides=("world.tiles.size_m=0.16683", "world.camera.px_per_tile=120.6"),
         recovery_limit_s=None,
         shows=_mismatch_or_enclosed,
