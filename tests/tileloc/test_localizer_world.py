@@ -196,3 +196,17 @@ def test_state_round_trip_keeps_the_new_state() -> None:
         b.compass_set_aside,
         b.period_m,
     )
+
+
+def test_division_by_the_period_interval_encloses_every_quotient() -> None:
+    from tileloc.intervals import div_posiv
+
+    rng = random.Random(2)
+    for _ in range(2000):
+        a = sorted(rng.uniform(-3, 3) for _ in range(2))
+        c_lo = rng.uniform(0.1, 0.3)
+        c = (c_lo, c_lo + rng.uniform(0, 0.01))
+        lo, hi = div_posiv(a[0], a[1], *c)
+        for _ in range(5):
+            q = rng.uniform(*a) / rng.uniform(*c)
+            assert lo <= q <= hi
