@@ -7,8 +7,8 @@ from typing import Any
 from tileloc.sim.nodes import CAMERA
 from tileloc.sim.run import build_lockstep, private_virtual_bus
 from tileloc.sim.scenario import sim_config
+from tileloc.units import NS
 
-NS = 1_000_000_000
 # Frames delivered at their exposure (world.camera.latency_s mirrors camera.latency_s): these tests
 # are about the cadence itself; late frames are tests/sim/test_world.py's.
 ON_TIME = ["camera.latency_s=0"]

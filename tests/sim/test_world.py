@@ -15,9 +15,8 @@ from tileloc.sim.camera import SimCamera
 from tileloc.sim.model_check import outside_model
 from tileloc.sim.run import build_lockstep, private_virtual_bus, run_fast
 from tileloc.sim.scenario import sim_config
+from tileloc.units import NS
 from tileloc.vision import estimate_px_per_tile
-
-NS = 1_000_000_000
 
 
 def test_world_keys_mirror_the_belief_and_override_only_the_world() -> None:
