@@ -80,11 +80,30 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
+def fast_figures(
+    config: Any, record: str | None = None, *, names: list[Any] | None = None, **run_kwargs: Any
+) -> tuple[dict[str, Any], Any, Any]:
+    """One `tileloc sim --fast` run: (its figures as `--json` prints them, the FastResult, its
+    scored frames `eval.frames`). `tileloc sweep` runs exactly this, so a sweep's row and the
+    rerun command it gives agree figure for figure.
+    """
+    from tileloc.sim import eval as ev
+    from tileloc.sim.run import run_fast
+
+    log = ev.Log()
+    result = run_fast(config, record, tap=log.tap, names=names, **run_kwargs)
+    scored = ev.frames(log)
+    figures: dict[str, Any] = ev.metrics(log, scored=scored)
+    figures["real_time_factor"] = round(result.real_time_factor, 2)
+    figures["nodes"] = ",".join(result.nodes)
+    return figures, result, scored
+
+
 def _run_sim(args: argparse.Namespace) -> int:
     if args.fast:
         spin_opencv_workers()
     from tileloc.sim import eval as ev
-    from tileloc.sim.run import node_set, print_progress, run_fast, run_realtime
+    from tileloc.sim.run import node_set, print_progress, run_realtime
     from tileloc.sim.scenario import sim_config
 
     overrides = list(args.overrides or [])
@@ -102,11 +121,9 @@ def _run_sim(args: argparse.Namespace) -> int:
         "image_format": args.record_image_format,
     }
     if args.fast:
-        log = ev.Log()
-        result = run_fast(config, args.record, progress=progress, tap=log.tap, names=names, **rec_kwargs)
-        figures: dict[str, Any] = ev.metrics(log)
-        figures["real_time_factor"] = round(result.real_time_factor, 2)
-        figures["nodes"] = ",".join(result.nodes)
+        figures, _result, _frames = fast_figures(
+            config, args.record, progress=progress, names=names, **rec_kwargs
+        )
     else:
         # Real time is interactive: without --duration it runs until Ctrl-C.
         rc = run_realtime(

@@ -193,27 +193,71 @@ def _max(values: np.ndarray) -> float | None:
     return float(np.max(values)) if len(values) else None
 
 
-def metrics(log: Log, tracking_settle_s: float = TRACKING_SETTLE_S) -> dict[str, Any]:
-    """The figures of one run (module docstring); None where a figure has no data."""
+@dataclass
+class Frames:
+    """The scored estimates of a run, one entry per frame (the arrays `metrics` reduces).
+
+    `dist_m` is the true position's distance from the floor's origin, where the tile lattice is
+    anchored: a sweep bins widths by it. Widths and errors are defined for every scored frame;
+    `metrics` keeps only those not `lost`.
+    """
+
+    idx: np.ndarray  # indices into log.estimates
+    stamps_ns: np.ndarray
+    enclosed: np.ndarray
+    lost: np.ndarray
+    width_mm: np.ndarray
+    heading_width_deg: np.ndarray
+    error_mm: np.ndarray
+    heading_error_deg: np.ndarray
+    dist_m: np.ndarray
+    truth: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def frames(log: Log, track: TruthTrack | None = None) -> Frames:
+    """Score every estimate inside the truth's span (module docstring): the per-frame figures."""
+    track = TruthTrack(log.truth) if track is None else track
+    ests = log.estimates
+    stamps = np.array([e.stamp_ns for e in ests], dtype=np.int64)
+    scored = track.covers(stamps) if len(ests) else np.zeros(0, dtype=bool)
+    idx = np.flatnonzero(scored)
+    if not len(idx):
+        e = np.zeros(0)
+        return Frames(idx, stamps[idx], e.astype(bool), e.astype(bool), e, e, e, e, e, (e, e, e))
+    tx, ty, th = track.at(stamps[idx])
+    sel = [ests[i] for i in idx]
+    enclosed = np.array([encloses(e, x, y, h) for e, x, y, h in zip(sel, tx, ty, th, strict=True)])
+    lost = np.array([e.status == "lost" for e in sel])
+    widths = np.array([max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) for e in sel]) * 1e3
+    hwidths = np.degrees(np.array([e.hull[2][1] - e.hull[2][0] for e in sel]))
+    err = np.hypot(np.array([e.x_m for e in sel]) - tx, np.array([e.y_m for e in sel]) - ty) * 1e3
+    herr = np.degrees(np.abs(wrap_pi(np.array([e.heading_rad for e in sel]) - th)))
+    return Frames(
+        idx, stamps[idx], enclosed, lost, widths, hwidths, err, herr, np.hypot(tx, ty), (tx, ty, th)
+    )
+
+
+def metrics(
+    log: Log, tracking_settle_s: float = TRACKING_SETTLE_S, scored: Frames | None = None
+) -> dict[str, Any]:
+    """The figures of one run (module docstring); None where a figure has no data.
+
+    `scored`: the run's `frames(log)`, when the caller already has them.
+    """
     track = TruthTrack(log.truth)
     out: dict[str, Any] = dict.fromkeys(METRIC_KEYS)
     ests = log.estimates
+    fr = frames(log, track) if scored is None else scored
+    idx = fr.idx
     stamps = np.array([e.stamp_ns for e in ests], dtype=np.int64)
     frame_stamps = np.array([e.image_stamp_ns or e.stamp_ns for e in ests], dtype=np.int64)
-    scored = track.covers(stamps) if len(ests) else np.zeros(0, dtype=bool)
-    idx = np.flatnonzero(scored)
     out["frames"] = int(len(idx))
     if len(idx):
-        tx, ty, th = track.at(stamps[idx])
-        sel = [ests[i] for i in idx]
-        enclosed = np.array([encloses(e, x, y, h) for e, x, y, h in zip(sel, tx, ty, th, strict=True)])
-        lost = np.array([e.status == "lost" for e in sel])
+        tx, ty, _th = fr.truth
+        lost = fr.lost
         ok = ~lost
-        widths = np.array([max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) for e in sel]) * 1e3
-        hwidths = np.degrees(np.array([e.hull[2][1] - e.hull[2][0] for e in sel]))
-        err = np.hypot(np.array([e.x_m for e in sel]) - tx, np.array([e.y_m for e in sel]) - ty) * 1e3
-        herr = np.degrees(np.abs(wrap_pi(np.array([e.heading_rad for e in sel]) - th)))
-        out["enclosure_rate"] = float(enclosed.mean())
+        widths, hwidths, err, herr = fr.width_mm, fr.heading_width_deg, fr.error_mm, fr.heading_error_deg
+        out["enclosure_rate"] = float(fr.enclosed.mean())
         out["median_width_mm"] = _pct(widths[ok], 50)
         out["p95_width_mm"] = _pct(widths[ok], 95)
         out["median_heading_width_deg"] = _pct(hwidths[ok], 50)
