@@ -9,8 +9,8 @@ Enclosure is counted over all frames, with a one-sided upper confidence bound on
 rate (Clopper-Pearson). Frames of one run are not independent (a set that misses the truth misses
 it for several frames running), so the frame bound treats them as if they were and is optimistic
 when violations cluster. Runs are independent (each its own seed), so two bounds at the run level
-sit beside it: on the probability that a run sees any violation, and (Hoeffding, valid whatever the
-correlation inside a run) on the mean per-run violation rate.
+sit beside it: on the probability that a run sees any violation, and (empirical Bernstein, valid
+whatever the correlation inside a run) on the expected per-run violation rate.
 """
 
 from __future__ import annotations
@@ -113,11 +113,20 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> flo
     return float(beta.ppf(confidence, k + 1, n - k))
 
 
-def hoeffding_upper(mean: float, n: int, confidence: float = CONFIDENCE) -> float | None:
-    """Upper bound on the expectation of a [0, 1] variable from the mean of n independent draws."""
-    if n <= 0:
+def empirical_bernstein_upper(values: list[float], confidence: float = CONFIDENCE) -> float | None:
+    """Upper bound on the expectation of a [0, 1] variable from n independent draws of it.
+
+    Maurer & Pontil's empirical Bernstein bound (2009, theorem 4): it uses the draws' variance, so
+    with runs that rarely violate it is far tighter than Hoeffding's (at n = 1000 runs and no
+    violation, 0.0086 against 0.039).
+    """
+    n = len(values)
+    if n < 2:
         return None
-    return min(1.0, mean + math.sqrt(math.log(1.0 / (1.0 - confidence)) / (2.0 * n)))
+    v = np.asarray(values, dtype=np.float64)
+    log_term = math.log(2.0 / (1.0 - confidence))
+    bound = v.mean() + math.sqrt(2.0 * v.var(ddof=1) * log_term / n) + 7.0 * log_term / (3.0 * (n - 1))
+    return min(1.0, float(bound))
 
 
 # -- aggregate ----------------------------------------------------------------------------------
@@ -171,12 +180,13 @@ def aggregate(
         "runs_with_violation": with_violation,
         "run_violation_probability_upper_95": clopper_pearson_upper(with_violation, len(run_rates)),
         "mean_run_violation_rate": mean_rate,
-        "mean_run_violation_rate_upper_95": hoeffding_upper(mean_rate, len(run_rates)),
+        "mean_run_violation_rate_upper_95": empirical_bernstein_upper(run_rates),
         "method": (
             "Clopper-Pearson one-sided 95 % upper bounds. violation_rate_upper_95 treats frames as "
             "independent (optimistic: a run's violations cluster); run_violation_probability_upper_95 "
             "counts runs with any violation (runs are independent); mean_run_violation_rate_upper_95 "
-            "is Hoeffding's on the mean of the per-run rates, valid however a run's frames correlate"
+            "is the empirical Bernstein bound on the expected per-run rate, valid however a run's frames "
+            "correlate"
         ),
     }
     distance = [

@@ -34,9 +34,19 @@ def _sweep(*argv: str, timeout_s: float = 240) -> tuple[int, dict, str]:
 
 
 def test_acceptance_four_seeds_on_a_local_cluster(tmp_path: Path) -> None:
-    table = tmp_path / "runs.jsonl"
+    table, report = tmp_path / "runs.jsonl", tmp_path / "report.html"
     rc, out, err = _sweep(
-        "--scenario", "default", "--seeds", "0:3", "--duration", "20", "--json", "--out", str(table)
+        "--scenario",
+        "default",
+        "--seeds",
+        "0:3",
+        "--duration",
+        "20",
+        "--json",
+        "--out",
+        str(table),
+        "--report",
+        str(report),
     )
     assert rc == 0, err
     assert out["engine"] == "dask"
@@ -60,6 +70,8 @@ def test_acceptance_four_seeds_on_a_local_cluster(tmp_path: Path) -> None:
     assert agg["error_mm"]["p95"] < agg["width_mm"]["p95"]
     assert sum(b["frames"] for b in agg["width_by_distance"]) == 2400
     assert len(agg["worst_runs"]) == 4
+    page = report.read_text()
+    assert page.count("<svg") == 4 and "tileloc sim --fast --scenario default --seed 3" in page
     # Progress went to stderr as plain lines (not a terminal): never a carriage return.
     assert "4/4 runs" in err and "\r" not in err
 
@@ -224,8 +236,10 @@ def test_clopper_pearson_upper_bounds() -> None:
     assert st.clopper_pearson_upper(1, 10) == pytest.approx(0.3942, abs=1e-4)  # tabulated value
     assert st.clopper_pearson_upper(10, 10) == 1.0
     assert st.clopper_pearson_upper(0, 0) is None
-    # Hoeffding's bound on a mean of n runs' rates shrinks as 1/sqrt(n).
-    assert st.hoeffding_upper(0.0, 100) == pytest.approx(np.sqrt(np.log(20) / 200))
+    # The per-run bound: with no violation in 1000 runs, only its 1/n term is left.
+    assert st.empirical_bernstein_upper([0.0] * 1000) == pytest.approx(7 * np.log(40) / (3 * 999))
+    spread = st.empirical_bernstein_upper([0.0, 0.01] * 500)
+    assert spread is not None and 0.005 < spread < 0.02
 
 
 def test_histograms_merge_exactly_and_give_quantiles_within_their_resolution() -> None:
