@@ -5,25 +5,50 @@ as `tileloc sim --fast` runs it), and the simulator alone (world, camera, CAN em
 scripted drive: no vision, no localizer). The machine is shared, so CPU time is reported beside
 wall time, and each set runs `--repeat` times, interleaved: its figures are those of the median
 run, with every run's real-time factor (simulated seconds per wall second) beside them.
+
+A third set, `recorded`, is the whole node set again with `--record` as `tileloc sim --fast
+--record f.mcap` writes it (the CLI's own image defaults): `record_ratio` is the median over the
+repeats of its wall time against the unrecorded run of the same repeat, the cost of recording.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import statistics
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
+
+import msgspec
 
 from tileloc.runtime.bench import Bench
 
 
-def _one(config: Any, names: list[str] | None) -> dict[str, Any]:
+def record_defaults() -> dict[str, Any]:
+    """`run_fast`'s recording options as `tileloc sim --record` sets them when given no others."""
+    from tileloc.sim.commands import SIM
+
+    parser = argparse.ArgumentParser()
+    SIM.add_arguments(parser)
+    ns = parser.parse_args([])
+    return {"image_every": ns.record_images_every, "image_format": ns.record_image_format}
+
+
+def _one(config: Any, names: list[str] | None, record: Path | None = None) -> dict[str, Any]:
     from tileloc.sim.run import run_fast
 
+    kwargs = record_defaults() if record is not None else {}
     cpu0 = time.process_time()
-    result = run_fast(config, names=names)
+    result = run_fast(config, record, names=names, **kwargs)
     cpu_s = time.process_time() - cpu0
+    extra = {}
+    if record is not None:
+        extra["file_mb"] = round(record.stat().st_size / 1e6, 2)
+        record.unlink()
     return {
+        **extra,
         "nodes": ",".join(result.nodes),
         "sim_s": result.sim_s,
         "wall_s": round(result.wall_s, 3),
@@ -54,9 +79,18 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     repeat = args.repeat if args.repeat else (1 if args.quick else 3)
     # Interleaved, so that a slow spell of a shared machine falls on both sets alike.
     runs: dict[str, list[dict[str, Any]]] = {"full": [], "sim_only": []}
-    for _ in range(repeat):
-        runs["full"].append(_one(config, full_names))
-        runs["sim_only"].append(_one(config, sim_only))
+    record = getattr(args, "record", True)
+    if record:
+        runs["recorded"] = []
+    # A short run first: the vision's compiled kernels load on the first frame, which would
+    # otherwise fall on the first measured run (and on the record ratio's first pair).
+    _one(msgspec.structs.replace(config, sim=msgspec.structs.replace(config.sim, duration_s=1.0)), full_names)
+    with tempfile.TemporaryDirectory(prefix="tileloc-bench-sim-") as tmp:
+        for k in range(repeat):
+            runs["full"].append(_one(config, full_names))
+            if record:
+                runs["recorded"].append(_one(config, full_names, record=Path(tmp) / f"run{k}.mcap"))
+            runs["sim_only"].append(_one(config, sim_only))
     figures: dict[str, Any] = {
         "scenario": args.scenario,
         "duration_s": duration_s,
@@ -69,6 +103,12 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     figures["real_time_factor"] = figures["full"]["real_time_factor"]
     figures["real_time_factor_range"] = [factors[0], factors[-1]]
     figures["target"] = ">= 10"
+    if record:
+        ratios = [r["wall_s"] / f["wall_s"] for f, r in zip(runs["full"], runs["recorded"], strict=True)]
+        figures["record_ratio"] = round(statistics.median(ratios), 3)
+        figures["record_ratio_runs"] = [round(r, 3) for r in ratios]
+        figures["record_options"] = record_defaults()
+        figures["record_target"] = "<= 1.15"
     return figures
 
 
@@ -101,6 +141,13 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         default=0,
         metavar="N",
         help="runs of each node set, interleaved (default 3, --quick 1)",
+    )
+    p.add_argument(
+        "--no-record",
+        dest="record",
+        action="store_false",
+        default=True,
+        help="skip the recorded run (and the record_ratio)",
     )
 
 
