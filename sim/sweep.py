@@ -28,7 +28,6 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass
-from pathlib import Path
 from typing import IO, Any
 
 import yaml
@@ -51,6 +50,9 @@ class RunSpec:
     duration_s: float | None
     config_file: str | None
     sets: tuple[str, ...]  # --set overrides common to every run
+    # The scenario's and --config's layers, read where the sweep starts: a worker on another
+    # machine needs neither file (None: read them on the worker, by name and path).
+    layers: tuple[dict[str, Any], ...] | None = None
 
     def overrides(self) -> list[str]:
         """The sweep's --set values, then this grid point's (which win)."""
@@ -134,8 +136,13 @@ def build_specs(
     duration_s: float | None = None,
     config_file: str | None = None,
     sets: list[str] | None = None,
+    layers: dict[str, tuple[dict[str, Any], ...]] | None = None,
 ) -> list[RunSpec]:
-    """Every scenario × grid point × seed (seeds innermost, so a grid point's runs are adjacent)."""
+    """Every scenario × grid point × seed (seeds innermost, so a grid point's runs are adjacent).
+
+    `layers`: per scenario, its config layers as `read_layers` gives them (None: workers read the
+    files themselves).
+    """
     keys = [k for k, _ in grid]
     points = list(itertools.product(*(vals for _, vals in grid))) if grid else [()]
     specs = []
@@ -149,6 +156,7 @@ def build_specs(
                 duration_s=duration_s,
                 config_file=config_file,
                 sets=tuple(sets or ()),
+                layers=None if layers is None else layers[scenario],
             )
         )
     return specs
@@ -173,13 +181,20 @@ def _worker_setup() -> None:
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Run one spec as `tileloc sim --fast` would: its figures and its mergeable frame summary."""
     _worker_setup()
+    from tileloc.runtime.config import load_config
     from tileloc.sim.commands import fast_figures
     from tileloc.sim.run import node_set
     from tileloc.sim.scenario import sim_config
 
-    config = sim_config(
-        spec.scenario, spec.config_file, spec.overrides(), duration_s=spec.duration_s, seed=spec.seed
-    )
+    if spec.layers is None:
+        config = sim_config(
+            spec.scenario, spec.config_file, spec.overrides(), duration_s=spec.duration_s, seed=spec.seed
+        )
+    else:  # sim_config's order: defaults <- scenario <- --config <- --set <- --duration/--seed
+        sets = [*spec.overrides(), f"sim.seed={spec.seed}"]
+        if spec.duration_s is not None:
+            sets.insert(-1, f"sim.duration_s={float(spec.duration_s)!r}")
+        config = load_config(None, sets, extra_layers=list(spec.layers))
     names, _notes = node_set(config)
     figures, result, frames = fast_figures(config, names=names)
     return {
@@ -385,14 +400,14 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress")
 
 
-def _scenarios(text: str) -> list[str]:
-    """The named scenarios, each checked here (a typo fails before a cluster starts)."""
+def read_layers(scenarios: list[str], config_file: str | None) -> dict[str, tuple[dict[str, Any], ...]]:
+    """Each scenario's layer and the --config file's, read and checked here: a typo fails before a
+    cluster starts, and workers elsewhere need neither file."""
+    from tileloc.runtime.config import read_yaml
     from tileloc.sim.scenario import scenario_layer
 
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    for name in names:
-        scenario_layer(name)  # raises ConfigError with the presets listed
-    return names
+    common = (read_yaml(config_file),) if config_file else ()
+    return {name: (scenario_layer(name), *common) for name in scenarios}
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -403,11 +418,9 @@ def _run(args: argparse.Namespace) -> int:
     logging.getLogger("distributed").setLevel(
         logging.DEBUG if getattr(args, "verbose", 0) >= 2 else logging.ERROR
     )
-    scenarios = _scenarios(args.scenario)
-    if args.config and not Path(args.config).is_file():
-        print(f"tileloc sweep: no config file {args.config}", file=sys.stderr)
-        return 2
-    specs = build_specs(scenarios, args.seeds, args.grid, args.duration, args.config, args.overrides)
+    scenarios = [s.strip() for s in args.scenario.split(",") if s.strip()]
+    layers = read_layers(scenarios, args.config)  # ConfigError: exit 2 with the presets listed
+    specs = build_specs(scenarios, args.seeds, args.grid, args.duration, args.config, args.overrides, layers)
     grid_keys = [k for k, _ in args.grid]
     out_path = args.out or time.strftime("sweep-%Y%m%d-%H%M%S.jsonl")
     cluster = None
