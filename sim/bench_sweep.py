@@ -8,13 +8,16 @@ runs. Both are measured warm: numba's kernels loaded and the cluster up before t
 shared machine falls on both; the figures are the medians.
 
 `efficiency` is the speed-up divided by the workers: what is left of each core's worth once the
-runs share the machine's memory bandwidth, caches and (with hyper-threads) cores.
+runs share the machine's memory bandwidth, caches and (with hyper-threads) cores, and, on a
+shared machine, the cores other processes take. `cpu_efficiency` leaves the latter out: simulated
+seconds per CPU second of a worker's run against the lone run's.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import statistics
 import time
 from typing import Any
@@ -41,14 +44,17 @@ def _one(scenario: str, duration_s: float, seed: int, overrides: list[str]) -> d
     from tileloc.sim.commands import fast_figures
     from tileloc.sim.scenario import sim_config
 
-    cpu0 = time.process_time()
-    _figures, result, _ = fast_figures(
-        sim_config(scenario, None, overrides, duration_s=duration_s, seed=seed)
-    )
+    # End to end, as the sweep is timed: config, node set-up, the run and its scoring.
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    config = sim_config(scenario, None, overrides, duration_s=duration_s, seed=seed)
+    _figures, result, _ = fast_figures(config)
+    wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
     return {
-        "wall_s": round(result.wall_s, 3),
-        "cpu_s": round(time.process_time() - cpu0, 3),
-        "sim_s_per_wall_s": round(result.sim_s / result.wall_s, 3),
+        "wall_s": round(wall_s, 3),
+        "loop_wall_s": round(result.wall_s, 3),
+        "cpu_s": round(cpu_s, 3),
+        "sim_s_per_wall_s": round(result.sim_s / wall_s, 3),
+        "sim_s_per_cpu_s": round(result.sim_s / cpu_s, 3),
     }
 
 
@@ -62,10 +68,13 @@ def _sweep(client: Any, specs: list[Any]) -> dict[str, Any]:
     if failed:
         raise RuntimeError(f"bench sweep: {len(failed)} runs failed: {failed[0]['error']}")
     sim_s = sum(r["sim_s"] for r in rows)
+    cpu_s = sum(r["cpu_s"] for r in rows)
     return {
         "wall_s": round(wall_s, 3),
         "sim_s": sim_s,
         "sim_s_per_wall_s": round(sim_s / wall_s, 3),
+        "cpu_s": round(cpu_s, 3),
+        "sim_s_per_cpu_s": round(sim_s / cpu_s, 3),
         "run_loop_wall_s_median": round(statistics.median(r["wall_s"] for r in rows), 3),
         "workers_used": len({r["worker"] for r in rows}),
     }
@@ -87,6 +96,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     repeat = args.repeat or (1 if quick else 2)
     overrides = list(getattr(args, "overrides", None) or [])
     seed0 = getattr(args, "seed", None) or 0
+    load_start = os.getloadavg()[0]
     _warm()
     t0 = time.perf_counter()
     cluster = local_cluster(workers)
@@ -105,8 +115,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         client.close()
         cluster.close()
+    load_end = os.getloadavg()[0]
     ratios = [m["sim_s_per_wall_s"] / o["sim_s_per_wall_s"] for o, m in zip(one, many, strict=True)]
     speedup = statistics.median(ratios)
+    cpu_ratios = [m["sim_s_per_cpu_s"] / o["sim_s_per_cpu_s"] for o, m in zip(one, many, strict=True)]
     return {
         "scenario": args.scenario,
         "duration_s": duration_s,
@@ -126,6 +138,11 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         "speedup": round(speedup, 3),
         "speedup_runs": [round(r, 3) for r in ratios],
         "efficiency": round(speedup / workers, 3),
+        # Per CPU second, a worker's run against the lone run: what running side by side costs
+        # each run itself, whatever else the machine was doing (the wall figures above are only
+        # as good as the cores the other processes left free; the load averages say how many).
+        "cpu_efficiency": round(statistics.median(cpu_ratios), 3),
+        "load_average_start_end": [round(load_start, 2), round(load_end, 2)],
     }
 
 

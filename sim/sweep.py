@@ -196,11 +196,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             sets.insert(-1, f"sim.duration_s={float(spec.duration_s)!r}")
         config = load_config(None, sets, extra_layers=list(spec.layers))
     names, _notes = node_set(config)
+    cpu0 = time.process_time()
     figures, result, frames = fast_figures(config, names=names)
     return {
         "figures": figures,
         "sim_s": result.sim_s,
         "wall_s": result.wall_s,
+        "cpu_s": time.process_time() - cpu0,
         "worker": f"{socket.gethostname()}:{os.getpid()}",
         "summary": sweep_stats.run_summary(frames),
     }
@@ -323,6 +325,7 @@ def run_sweep(
                 "error": "; ".join(errors) or None,
                 "sim_s": out["sim_s"],
                 "wall_s": round(out["wall_s"], 3),
+                "cpu_s": round(out["cpu_s"], 3),
                 "worker": out["worker"],
                 **{k: v for k, v in out["figures"].items() if k not in ("scenario", "seed")},
                 "command": spec.command(),
