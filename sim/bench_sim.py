@@ -107,6 +107,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
         ratios = [r["wall_s"] / f["wall_s"] for f, r in zip(runs["full"], runs["recorded"], strict=True)]
         figures["record_ratio"] = round(statistics.median(ratios), 3)
         figures["record_ratio_runs"] = [round(r, 3) for r in ratios]
+        # CPU time too: on a shared machine wall time swings with the other processes' load. It
+        # counts a writer thread's work as well, which spare cores hide from the wall time.
+        cpu = [r["cpu_s"] / f["cpu_s"] for f, r in zip(runs["full"], runs["recorded"], strict=True)]
+        figures["record_cpu_ratio"] = round(statistics.median(cpu), 3)
         figures["record_options"] = record_defaults()
         figures["record_target"] = "<= 1.15"
     return figures
