@@ -400,7 +400,8 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", default=None, metavar="OUT.html", help="write a self-contained HTML report")
     p.add_argument("--worst", type=int, default=5, metavar="N", help="worst runs listed (default 5)")
     p.add_argument("--json", action="store_true", help='print {"engine", "runs", "aggregate"} as one object')
-    p.add_argument("--quiet", action="store_true", help="no progress")
+    if "--quiet" not in p._option_string_actions:  # where the CLI does not give every command -q
+        p.add_argument("--quiet", action="count", default=0, help="no progress")
 
 
 def read_layers(scenarios: list[str], config_file: str | None) -> dict[str, tuple[dict[str, Any], ...]]:
@@ -437,10 +438,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"tileloc sweep: cannot reach the scheduler at {args.address}: {exc}", file=sys.stderr)
         return 2
     n_workers = len(client.scheduler_info().get("workers", {}))
-    if not args.quiet:
+    if not getattr(args, "quiet", 0):
         where = args.address or f"local cluster, {n_workers} workers, dashboard {client.dashboard_link}"
         print(f"tileloc sweep: {len(specs)} runs on {where}", file=sys.stderr)
-    progress = None if args.quiet else Progress(len(specs))
+    progress = None if getattr(args, "quiet", 0) else Progress(len(specs))
     wall0 = time.perf_counter()
     try:
         with open(out_path, "w") if out_path != "-" else open(os.devnull, "w") as table:
