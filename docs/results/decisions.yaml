@@ -7,7 +7,9 @@ columns:
   bench localizer: [median_us, p99_us, median_us_16, baseline_codac_median_us, ratio_baseline_over_ours]
   bench vision:
     [primary.median_ms, primary.p99_ms, primary.median_pos_err_px, primary.bound_violations, hough.median_ms, speed_ratio]
-  bench sim: [real_time_factor, full.ms_per_frame_wall, sim_only.real_time_factor, duration_s, runs]
+  bench sim: [real_time_factor, full.ms_per_frame_wall, sim_only.real_time_factor, duration_s, runs, record_ratio, record_cpu_ratio]
+  bench sweep:
+    [one_run.sim_s_per_wall_s, sweep.sim_s_per_wall_s, speedup, efficiency, cpu_efficiency, workers, duration_s]
   sim --fast:
     [enclosure_rate, median_width_mm, rms_error_mm, lost_fraction, dead_reckoning_rms_error_mm, tracking_rms_mm, real_time_factor]
 
@@ -134,3 +136,12 @@ decisions:
   - decision: "The compass's `latency_s` default is 30 ms."
     history: "the CAN driver stamps SBG frames at its 200 Hz tick, behind the device's cycle; `tileloc faults` saw more than 10 ms in real time at 1.3 rad/s turns."
     history_date: 2026-12-16
+
+  - decision: "`tileloc sweep` runs each seed as a process of its own on Dask distributed, one worker per core with one OpenCV thread."
+    measured: >-
+      {bench-sweep:workers} workers gave {bench-sweep:sweep.sim_s_per_wall_s:.2f} simulated s per wall s
+      against {bench-sweep:one_run.sim_s_per_wall_s:.2f} for a lone run ({bench-sweep:speedup:.2f}×, on a
+      shared machine); per CPU second a worker's run costs {bench-sweep:cpu_efficiency:.2f}× the lone
+      run's, so a machine's throughput is its cores times that.
+    history: "2 workers on the shared 2-core machine: 4.92 against 3.25 simulated s per wall s (1.54×), CPU efficiency 1.22."
+    history_date: 2026-12-17
