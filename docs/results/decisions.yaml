@@ -141,7 +141,7 @@ decisions:
     measured: >-
       {bench-sweep:workers} workers gave {bench-sweep:sweep.sim_s_per_wall_s:.2f} simulated s per wall s
       against {bench-sweep:one_run.sim_s_per_wall_s:.2f} for a lone run ({bench-sweep:speedup:.2f}×, on a
-      shared machine); per CPU second a worker's run costs {bench-sweep:cpu_efficiency:.2f}× the lone
-      run's, so a machine's throughput is its cores times that.
+      shared machine); a worker's run does {bench-sweep:cpu_efficiency:.2f}× the lone run's simulated
+      seconds per CPU second, so a machine's throughput is its free cores times that.
     history: "2 workers on the shared 2-core machine: 4.92 against 3.25 simulated s per wall s (1.54×), CPU efficiency 1.22."
     history_date: 2026-12-17
