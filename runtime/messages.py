@@ -262,15 +262,25 @@ def decode(payload: bytes | bytearray | memoryview, msg_type: type) -> Any:
         raise DecodeError(f"{msg_type.__name__}: {exc}") from None
 
 
-def _decode_image(payload: bytes | bytearray | memoryview) -> Image:
-    view = memoryview(payload)
+def _image_header(view: memoryview) -> tuple[ImageHeader, int]:
     if len(view) < _LEN.size:
         raise DecodeError(f"image payload of {len(view)} bytes has no header")
     (n,) = _LEN.unpack_from(view)
     if n > 4096 or _LEN.size + n > len(view):
         raise DecodeError(f"image header length {n} does not fit a payload of {len(view)} bytes")
-    header = decode(view[_LEN.size : _LEN.size + n], ImageHeader)
-    pixels = view[_LEN.size + n :]
+    return decode(view[_LEN.size : _LEN.size + n], ImageHeader), _LEN.size + n
+
+
+def decode_image_header(payload: bytes | bytearray | memoryview) -> ImageHeader:
+    """An image payload's header alone (stamp, size), the pixels not decoded: for tools that only
+    time frames. The payload may be cut after the header."""
+    return _image_header(memoryview(payload))[0]
+
+
+def _decode_image(payload: bytes | bytearray | memoryview) -> Image:
+    view = memoryview(payload)
+    header, start = _image_header(view)
+    pixels = view[start:]
     expected = header.width * header.height
     if len(pixels) != expected:
         raise DecodeError(
