@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import socket
 import sys
 import uuid
@@ -17,6 +18,24 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+# Left out of every run whose -m expression does not name them: `pytest`, `pytest -m "not processes"`
+# and `pytest -m processes` skip the VM and the minutes-long runs; `pytest -m vcan` or `-m slow` runs them.
+OPT_IN_MARKERS = ("vcan", "slow")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    expr = config.getoption("markexpr") or ""
+    skip = [m for m in OPT_IN_MARKERS if not re.search(rf"\b{m}\b", expr)]
+    if not skip:
+        return
+    kept, deselected = [], []
+    for item in items:
+        (deselected if any(item.get_closest_marker(m) for m in skip) else kept).append(item)
+    if deselected:
+        config.hook.pytest_deselected(items=deselected)
+        items[:] = kept
 
 
 @pytest.fixture

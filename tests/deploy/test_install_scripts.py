@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.processes  # runs install.sh and systemd-analyze
+
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 needs = pytest.mark.skipif(
     shutil.which("tileloc") is None or shutil.which("openssl") is None,

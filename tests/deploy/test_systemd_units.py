@@ -52,6 +52,7 @@ def _verify(root: Path, units: list[str]) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.processes
 def test_every_unit_verifies_without_warnings(tmp_path: Path) -> None:
     done = _verify(_root(tmp_path), UNITS)
     ours = [line for line in done.stderr.splitlines() if "tileloc" in line]
@@ -59,6 +60,7 @@ def test_every_unit_verifies_without_warnings(tmp_path: Path) -> None:
     assert ours == [], "\n".join(ours)
 
 
+@pytest.mark.processes
 def test_verification_catches_a_broken_unit(tmp_path: Path) -> None:
     """The check above can fail: a typo in a drop-in and a missing executable are both reported."""
     root = _root(tmp_path, executable=False)

@@ -23,9 +23,12 @@ from tileloc.runtime.config import ZenohConfig
 from tileloc.runtime.zenoh_session import open_session
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
-pytestmark = pytest.mark.skipif(
-    shutil.which("openssl") is None, reason="openssl missing (.ci/deploy-deps.sh)"
-)
+pytestmark = [
+    pytest.mark.processes,  # zenohd and node processes
+    pytest.mark.skipif(
+        shutil.which("openssl") is None, reason="openssl missing (.ci/deploy-deps.sh)"
+    ),
+]
 ROBOT = "acl" + str(int(time.time() * 1000) % 100000)
 USERS = {"tileloc-node": "node-secret", "operator": "op-secret", "viewer": "view-secret"}
 

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
+pytestmark = pytest.mark.processes  # measures a child interpreter
+
 
 def test_keep_freed_memory_stops_a_frame_from_faulting_in_fresh_pages() -> None:
     """A dozen 300 KB arrays per frame, made and freed: glibc's defaults fault them in every time."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 
 def test_node_processes_run_opencv_on_one_thread() -> None:
     import cv2
@@ -17,6 +19,7 @@ def test_node_processes_run_opencv_on_one_thread() -> None:
         cv2.setNumThreads(before)
 
 
+@pytest.mark.processes
 def test_realtime_priority_reaches_every_thread_or_says_why_not() -> None:
     # In a child process: the test process itself must stay on the normal scheduler.
     import subprocess
@@ -42,6 +45,7 @@ def test_realtime_priority_reaches_every_thread_or_says_why_not() -> None:
         assert said.startswith("normal (fifo:7 refused:") and threads == f"[({os.SCHED_OTHER}, 0)]"
 
 
+@pytest.mark.processes
 def test_a_node_process_freezes_its_start_up_objects_out_of_the_collector(tmp_path) -> None:
     # A full collection walked every module and table built at start: 56 and 77 ms pauses in
     # the localizer. `tileloc run` freezes them once the node has started.

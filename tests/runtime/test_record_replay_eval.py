@@ -23,9 +23,12 @@ from tileloc.runtime.recording import read_mcap
 from tileloc.runtime.zenoh_session import open_session
 
 COMMANDS = {ep.name for ep in entry_points(group="tileloc.commands")}
-pytestmark = pytest.mark.skipif(
-    not {"sim", "eval"} <= COMMANDS, reason="needs the sim engineer's `tileloc sim` and `tileloc eval`"
-)
+pytestmark = [
+    pytest.mark.processes,  # `tileloc sim`, `record` and `replay` processes
+    pytest.mark.skipif(
+        not {"sim", "eval"} <= COMMANDS, reason="needs the sim engineer's `tileloc sim` and `tileloc eval`"
+    ),
+]
 
 
 def _free_port() -> int:

@@ -24,6 +24,8 @@ from tileloc.runtime.config import ZenohConfig
 from tileloc.runtime.messages import Health, decode
 from tileloc.runtime.zenoh_session import open_session
 
+pytestmark = pytest.mark.processes  # routers, nodes and `tileloc up` as processes
+
 HERE = Path(__file__).resolve().parent
 NODES = "sdnotify_helper_nodes"
 

@@ -9,6 +9,8 @@ from zenoh_probe import Probe
 
 from tileloc.runtime.config import load_config
 
+pytestmark = pytest.mark.processes  # `tileloc up` and its node processes
+
 
 @pytest.fixture
 def up(zenoh_overrides, child_env, tileloc_cmd):

@@ -83,6 +83,7 @@ def _tileloc(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str
     )
 
 
+@pytest.mark.processes
 def test_hz_reports_rate_jitter_and_sizes(live: tuple[Publishers, list[str]]) -> None:
     pubs, args = live
     done = _tileloc("hz", "sensors/compass", "--json", "--window=2", "-n", "2", *args)
@@ -94,6 +95,7 @@ def test_hz_reports_rate_jitter_and_sizes(live: tuple[Publishers, list[str]]) ->
     assert min(sizes) <= last["size_min_B"] <= last["size_max_B"] <= max(sizes)
 
 
+@pytest.mark.processes
 def test_list_shows_live_keys_and_their_publishers_health(live: tuple[Publishers, list[str]]) -> None:
     _, args = live
     done = _tileloc("list", "--json", "--duration=2", *args)
@@ -105,6 +107,7 @@ def test_list_shows_live_keys_and_their_publishers_health(live: tuple[Publishers
     assert rows["cmd/wheels"]["publishers"] == []  # no health names it: unknown publisher
 
 
+@pytest.mark.processes
 def test_record_then_replay_republishes_the_same_bytes(
     live: tuple[Publishers, list[str]], tmp_path: Path
 ) -> None:

@@ -26,6 +26,8 @@ from view_feed import Feed  # noqa: E402
 from tileloc.runtime.messages import Estimate, Hypothesis, Observation, Truth, encode  # noqa: E402
 from tileloc.runtime.recording import McapWriter  # noqa: E402
 
+pytestmark = pytest.mark.processes  # `tileloc view`, `tileloc sim` and chromium processes
+
 CHROMIUM = shutil.which("chromium")
 LAYERS = {"grid", "path", "truth", "estimate", "setpoint", "image", "grid-overlay"}
 

@@ -6,6 +6,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 from zenoh_probe import Probe
 
 from tileloc.runtime.config import load_config
@@ -87,6 +88,7 @@ def test_client_without_router_fails_with_a_clear_error(zenoh_overrides) -> None
         raise AssertionError("a client session opened with no router")
 
 
+@pytest.mark.processes
 def test_garbage_over_zenoh_is_counted_and_the_node_keeps_working(
     zenoh_overrides, child_env, tileloc_cmd
 ) -> None:

@@ -22,6 +22,8 @@ from tileloc.runtime.keys import RECOVERY, key
 from tileloc.runtime.messages import Odometry, decode
 from tileloc.runtime.zenoh_session import ZenohBus, open_session
 
+pytestmark = pytest.mark.processes  # a router process, killed and restarted
+
 
 def _odometry(seq: int) -> Odometry:
     return Odometry(

@@ -41,6 +41,7 @@ def test_frames_reach_every_other_bus_but_not_the_sender() -> None:
     assert not list(bus_dir(ch).glob("*.sock"))  # shutdown removes its socket
 
 
+@pytest.mark.processes
 def test_between_processes() -> None:
     ch = _channel()
     rx = can.Bus(interface="tileloc_local", channel=ch)

@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from tileloc.sim.commands import spin_opencv_workers
 
 PROBE = """
@@ -24,10 +26,12 @@ def _probe(env_value: str | None = None) -> str:
     return out.stdout.strip()
 
 
+@pytest.mark.processes
 def test_applied_before_cv2_loads_and_not_left_for_child_processes() -> None:
     assert _probe() == "True True None"
 
 
+@pytest.mark.processes
 def test_a_setting_of_the_user_is_kept() -> None:
     assert _probe("2000") == "True True 2000"
 

@@ -88,6 +88,7 @@ RESULT_KEYS = {
 }  # fmt: skip
 
 
+@pytest.mark.processes
 def test_quick_suite_runs_every_class(report: dict) -> None:
     names = [s["name"] for s in report["scenarios"]]
     assert names == quick_names()
@@ -95,6 +96,7 @@ def test_quick_suite_runs_every_class(report: dict) -> None:
     assert {s["family"] for s in report["scenarios"]} == set(FAMILIES)  # every family in the quick set
 
 
+@pytest.mark.processes
 def test_every_quick_scenario_survived(report: dict) -> None:
     failed = {s["name"]: s["failures"] for s in report["scenarios"] if not s["survived"]}
     assert not failed
@@ -102,6 +104,7 @@ def test_every_quick_scenario_survived(report: dict) -> None:
     assert report["all_survived"]
 
 
+@pytest.mark.processes
 def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None:
     for s in report["scenarios"]:
         if s["assumptions_hold"]:
@@ -125,6 +128,7 @@ def test_enclosure_and_recovery_where_the_assumptions_hold(report: dict) -> None
         assert by[name]["recovery_time_s"] is not None and by[name]["recovery_time_s"] <= 1.0, by[name]
 
 
+@pytest.mark.processes
 def test_each_fault_shows_in_a_status_or_counter(report: dict) -> None:
     by = {s["name"]: s for s in report["scenarios"]}
     blackout = by["camera_blackout_1s"]["figures"]
@@ -143,6 +147,7 @@ def test_each_fault_shows_in_a_status_or_counter(report: dict) -> None:
     assert by["zenoh_link_loss"]["figures"]["estimates_backwards"] == 0
 
 
+@pytest.mark.processes
 def test_rejections_are_counted(report: dict) -> None:
     by = {s["name"]: s for s in report["scenarios"]}
     assert by["frozen_frame"]["rejected_by"]["localizer.image_frozen"] > 0
@@ -155,6 +160,7 @@ def test_rejections_are_counted(report: dict) -> None:
     assert burst["commands_received"] + burst["commands_dropped"] >= 0.9 * burst["commands_sent"]
 
 
+@pytest.mark.processes
 def test_a_crashed_localizer_is_restarted_and_resumes() -> None:
     # Not in the quick set (sim/faults/processes.py: its re-lock depends on zenoh-ext delivering the
     # driver's history first); restart, resume, enclosure and bounded memory always hold.

@@ -10,6 +10,8 @@ import pytest
 
 from tileloc.runtime.recording import read_mcap
 
+pytestmark = pytest.mark.processes  # a real-time `tileloc sim`, every node a process
+
 
 @pytest.mark.slow
 def test_realtime_run_records_and_evaluates(
