@@ -41,8 +41,8 @@ from tileloc.runtime.messages import (
     decode,
     decode_image_header,
 )
+from tileloc.units import NS
 
-NS = 1_000_000_000
 LISTEN_S = 3.0  # three health periods: every node reports at least twice
 PROBE_TIMEOUT_S = 1.0  # per router endpoint: with nothing running, the doctor answers at once
 CLOCK_TOLERANCE_S = 0.5  # stamp vs this machine's clock: delivery takes ms; a clock off by this is wrong

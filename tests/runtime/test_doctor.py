@@ -12,8 +12,8 @@ import pytest
 from tileloc.runtime.config import load_config
 from tileloc.runtime.doctor import Check, Snapshot, can_link_up, evaluate, probe_router
 from tileloc.runtime.messages import Compass, Estimate, Health, Hypothesis, Observation, Odometry
+from tileloc.units import NS
 
-NS = 1_000_000_000
 T0 = 1_800_000_000 * NS  # receive times: any wall-clock epoch
 
 
