@@ -108,6 +108,7 @@ def test_the_repositorys_page_is_the_generators_output(tmp_path: Path) -> None:
     assert out.read_text() == (ROOT / "docs/performance.md").read_text(), "run `tileloc perf doc`"
 
 
+@pytest.mark.processes
 def test_the_command_line_records_and_writes_where_told(tmp_path: Path) -> None:
     import subprocess
 
