@@ -55,6 +55,7 @@ START_HINT = (
     "or `sudo systemctl start tileloc.target` on an installed robot), or a router alone (`tileloc router`)"
 )
 NMT_OK = "operational"
+SCALE_KEY = "scale_px_per_tile"  # the vision's measured scale, in an observation's quality
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -285,12 +286,9 @@ def _counter_delta(snap: Snapshot, node: str, prefix: str) -> dict[str, int]:
 
 
 def measured_scale(obs: Iterable[Observation]) -> float | None:
-    """The median of the observations' measured px_per_tile (a `quality` key naming it), if any."""
+    """The median of the px_per_tile the vision measured in each frame (`quality[SCALE_KEY]`)."""
     vals = [
-        float(v)
-        for o in obs
-        for k, v in o.quality.items()
-        if "px_per_tile" in k and math.isfinite(float(v)) and v > 0
+        float(v) for o in obs if (v := o.quality.get(SCALE_KEY)) is not None and math.isfinite(v) and v > 0
     ]
     return statistics.median(vals) if vals else None
 

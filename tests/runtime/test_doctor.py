@@ -38,7 +38,7 @@ def _healthy(
                 (t, Health(stamp_ns=t - offset_ns, node=name, status=status, detail=d, uptime_s=10.0 + k))
             )
     box = ((0.0, 0.002), (0.0, 0.002), (0.0, 0.01))
-    quality = {} if px_per_tile is None else {"px_per_tile": px_per_tile}
+    quality = {} if px_per_tile is None else {"scale_px_per_tile": px_per_tile, "scale_ratio": 1.0}
     for i in range(90):
         t = T0 + i * NS // 30
         stamp = t - offset_ns - 5_000_000
