@@ -66,6 +66,7 @@ def test_a_table_per_benchmark_and_a_line_per_decision(tmp_path: Path) -> None:
     assert "(no result `missing`) ms" in page
 
 
+@pytest.mark.processes
 def test_record_runs_a_command_and_wraps_its_json(tmp_path: Path) -> None:
     script = "import json; print('progress...'); print(json.dumps({'median_ms': 1.25, 'nested': {'n': 3}}))"
     path = record("probe", [sys.executable, "-c", script], tmp_path)
@@ -78,6 +79,7 @@ def test_record_runs_a_command_and_wraps_its_json(tmp_path: Path) -> None:
     assert load_results(tmp_path)[0]["name"] == "probe"
 
 
+@pytest.mark.processes
 def test_record_refuses_a_failing_command_or_one_without_json(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="exited 3"):
         record("bad", [sys.executable, "-c", "import sys; sys.exit(3)"], tmp_path)
@@ -106,6 +108,7 @@ def test_the_repositorys_page_is_the_generators_output(tmp_path: Path) -> None:
     assert out.read_text() == (ROOT / "docs/performance.md").read_text(), "run `tileloc perf doc`"
 
 
+@pytest.mark.processes
 def test_the_command_line_records_and_writes_where_told(tmp_path: Path) -> None:
     import subprocess
 
