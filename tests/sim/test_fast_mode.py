@@ -36,7 +36,8 @@ def test_same_seed_same_run_bit_for_bit_other_seed_differs() -> None:
     c, _, _ = _run(seed=4, duration_s=1.5)
     assert a == b and ma == mb
     assert a != c
-    assert ra.frames == 45  # 1.5 s at 30 fps  # type: ignore[attr-defined]
+    # 45 exposures in 1.5 s at 30 fps; the last one's frame is still in flight (camera.latency_s).
+    assert ra.frames == 44  # type: ignore[attr-defined]
 
 
 def test_node_set_uses_the_can_driver_by_default() -> None:
