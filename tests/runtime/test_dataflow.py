@@ -133,6 +133,7 @@ def _graph_json(tileloc_cmd: list[str], sets: list[str]) -> dict:
     return json.loads(done.stdout)
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("extra", [[], ["--set", "nodes=[controller]"]])
 def test_graph_matches_what_up_starts(zenoh_overrides, child_env, tileloc_cmd, extra: list[str]) -> None:
     sets = [a for o in zenoh_overrides for a in ("--set", o)] + extra
@@ -166,6 +167,7 @@ def test_graph_matches_what_up_starts(zenoh_overrides, child_env, tileloc_cmd, e
                 proc.wait()
 
 
+@pytest.mark.processes
 def test_graph_nodes_prints_a_deployment_for_install_sh() -> None:
     done = subprocess.run(
         [sys.executable, "-m", "tileloc.runtime.cli", "graph", "--nodes", "robot"],
