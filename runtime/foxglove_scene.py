@@ -272,8 +272,9 @@ def flat_schema(msg_type: type) -> dict[str, object]:
 
     msgspec's schema uses `$ref`/`$defs` for nested structs, `prefixItems` for tuples and a
     typeless `enum` for Literals, which Foxglove's parser rejects. Here every `$ref` is inlined,
-    tuples become typed arrays with a fixed length, enums get their type, and a union of types
-    (Health.detail's values) is left untyped inside a typed object.
+    tuples become typed arrays with a fixed length, enums get their type, an optional field
+    (`X | None`) is typed as X, and a union of types (Health.detail's values) is left untyped
+    inside a typed object.
     """
     raw = msgspec.json.schema(msg_type)
     defs = raw.get("$defs", {})
@@ -291,7 +292,10 @@ def flat_schema(msg_type: type) -> dict[str, object]:
             elif k in ("items", "additionalProperties") and isinstance(v, dict):
                 out[k] = walk(v)
             elif k == "anyOf" and isinstance(v, list):
-                continue  # a union: the enclosing object/array stays typed, the value is free
+                members = [walk(x) for x in v if x.get("type") != "null"]
+                if len(members) == 1:  # `X | None`: typed as X (the value may be null: not set)
+                    out.update(members[0])
+                # any other union: the enclosing object/array stays typed, the value is free
             else:
                 out[k] = v
         items = node.get("prefixItems")

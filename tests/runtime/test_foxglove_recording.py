@@ -110,15 +110,21 @@ def test_ros2_export_reads_back_with_rosbags(recording: Path, tmp_path: Path) ->
     for _t, msg in poses[10:]:
         stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec - FAST_EPOCH_NS
         i = bisect.bisect_left(stamps, stamp)
-        if i >= len(stamps) or stamps[i] != stamp:
+        if i == 0 or i >= len(stamps):
             continue
-        tr = truth[stamps[i]]
+        # The truth between its two samples around the estimate's stamp (linear: over a few ms
+        # at walking speed the curvature is far below the slack).
+        a, b = truth[stamps[i - 1]], truth[stamps[i]]
+        f = (stamp - stamps[i - 1]) / (stamps[i] - stamps[i - 1])
+        tx, ty = a.x_m + f * (b.x_m - a.x_m), a.y_m + f * (b.y_m - a.y_m)
+        th = a.heading_rad + f * math.remainder(b.heading_rad - a.heading_rad, 2 * math.pi)
         cov = msg.pose.covariance
         p = msg.pose.pose
         yaw = 2 * math.atan2(p.orientation.z, p.orientation.w)
-        assert abs(p.position.x - tr.x_m) <= math.sqrt(cov[0]) + 1e-9
-        assert abs(p.position.y - tr.y_m) <= math.sqrt(cov[7]) + 1e-9
-        assert abs(math.remainder(yaw - tr.heading_rad, 2 * math.pi)) <= math.sqrt(cov[35]) + 1e-6
+        slack = 1e-5
+        assert abs(p.position.x - tx) <= math.sqrt(cov[0]) + slack
+        assert abs(p.position.y - ty) <= math.sqrt(cov[7]) + slack
+        assert abs(math.remainder(yaw - th, 2 * math.pi)) <= math.sqrt(cov[35]) + 1e-6
         checked += 1
     assert checked > 50
 

@@ -178,10 +178,21 @@ def test_derived_foxglove_messages_decode_to_the_estimate(tmp_path: Path) -> Non
 
 def test_format1_recordings_still_read(tmp_path: Path) -> None:
     """A file written by the format-1 writer (base64 PNG in JSON), kept as a 21 kB fixture."""
+    from tileloc.runtime.keys import message_type
+
     old = Path(__file__).parent / "data" / "format1_png.mcap"
-    back = list(read_mcap(old))
-    key = lambda r: (r.log_time_ns, r.key)  # noqa: E731
-    assert sorted(back, key=key) == sorted(_traffic(), key=key)
+
+    def decoded(records: list[Record]) -> list[tuple]:
+        # Compared as messages: the payloads are from the day the file was written, and message
+        # types since gained fields with defaults, which the old payloads decode to.
+        out = []
+        for r in sorted(records, key=lambda r: (r.log_time_ns, r.key)):
+            msg = m.decode(r.payload, message_type(key_path(r.key)))
+            body = (m.to_json_dict(msg), msg.pixels.tobytes()) if isinstance(msg, m.Image) else m.to_json_dict(msg)
+            out.append((r.key, r.log_time_ns, r.encoding, body))
+        return out
+
+    assert decoded(list(read_mcap(old))) == decoded(_traffic())
 
 
 def test_background_writer_blocks_and_keeps_everything(tmp_path: Path) -> None:
