@@ -382,13 +382,7 @@ class LocalizerNode(Node):
         else:
             self.ctx.publish(
                 "state/observation",
-                m.Observation(
-                    stamp_ns=msg.stamp_ns,
-                    image_stamp_ns=msg.stamp_ns,
-                    y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
-                    bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
-                    quality={k: float(v) for k, v in obs.quality.items() if _finite_number(v)},
-                ),
+                m.Observation.of(msg.stamp_ns, msg.stamp_ns, obs),
             )
             self._account("observation", self.loc.on_observation(msg.stamp_ns, obs.y, obs.bound))
         self._publish(msg.stamp_ns)
@@ -430,7 +424,3 @@ def _same_pixels(a: np.ndarray, b: np.ndarray) -> bool:
     fa, fb = a.reshape(-1), b.reshape(-1)
     step = max(1, fa.size // 512)
     return bool(np.array_equal(fa[::step], fb[::step]) and np.array_equal(a, b))
-
-
-def _finite_number(v: object) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)

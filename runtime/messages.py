@@ -117,12 +117,41 @@ class Estop(Message, kw_only=True):
 
 
 class Observation(Message, kw_only=True):
-    """state/observation: tile parameters y (canonical, tile units/rad) from one camera frame."""
+    """state/observation: tile parameters y (canonical, tile units/rad) from one camera frame.
+
+    `mismatch`: the vision found the frame outside the model's tolerances (its bound is not
+    promised; the localizer takes it as an outlier), `mismatch_reason` says which test ("scale",
+    "lattice", "scales", "+"-joined) and `quality` carries the figures (scale_ratio,
+    line_residual_tiles, line_allowed_tiles, scale_split, ...). Both default, so payloads
+    written before they existed still decode (as unflagged frames).
+    """
 
     image_stamp_ns: NonNegInt
     y: tuple[float, float, float]
     bound: tuple[float, float, float]
     quality: dict[str, float] = {}
+    mismatch: bool = False
+    mismatch_reason: Annotated[str, msgspec.Meta(max_length=200)] = ""
+
+    @classmethod
+    def of(cls, stamp_ns: int, image_stamp_ns: int, obs: Any) -> Observation:
+        """The wire message of a `tileloc.vision.Observation`: its numbers in `quality`, its flag
+        and reason as fields (a dict of floats cannot hold them, and the flag must reach whoever
+        listens: a flagged frame's bound is not promised)."""
+        q = obs.quality
+        return cls(
+            stamp_ns=stamp_ns,
+            image_stamp_ns=image_stamp_ns,
+            y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
+            bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
+            quality={
+                k: float(v)
+                for k, v in q.items()
+                if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            },
+            mismatch=bool(q.get("mismatch", False)),
+            mismatch_reason=str(q.get("mismatch_reason", ""))[:200],
+        )
 
 
 class Hypothesis(msgspec.Struct, forbid_unknown_fields=True):

@@ -130,3 +130,42 @@ def _encodable(v) -> bool:
         return True
     except (TypeError, ValueError, OverflowError):
         return False
+
+
+def test_observation_carries_the_vision_mismatch_flag_and_its_figures() -> None:
+    """A frame the vision flags (camera scale 10 % off, outside camera.scale_tol) reaches the wire
+    flagged, with its reason and figures; a payload written before the flag existed decodes as an
+    unflagged frame."""
+    from dataclasses import replace
+
+    from tileloc.render import render
+    from tileloc.robustness import (
+        DEFAULT_CAMERA,
+        DEFAULT_LINE_TOL_TILES,
+        DEFAULT_SCALE_TOL,
+        Case,
+        sample_case,
+    )
+    from tileloc.vision import TileObserver
+
+    rng = np.random.default_rng(4)
+    case: Case = sample_case("clean", rng)
+    true_cam = replace(DEFAULT_CAMERA, px_per_tile=DEFAULT_CAMERA.px_per_tile * 1.1)
+    img = render(case.pose, true_cam, case.floor, case.effects, rng)
+    obs = TileObserver(
+        DEFAULT_CAMERA, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL
+    ).observe(img)
+    assert obs is not None and obs.quality["mismatch"] is True
+    msg = m.Observation.of(7, 7, obs)
+    back = m.decode(m.encode(msg)[0], m.Observation)
+    assert back == msg
+    assert back.mismatch is True and "scale" in back.mismatch_reason.split("+")
+    assert back.quality["scale_ratio"] == pytest.approx(1.1, rel=0.003)
+    assert "line_allowed_tiles" in back.quality and "mismatch" not in back.quality
+    unflagged = dict(obs.quality, mismatch=False)
+    unflagged.pop("mismatch_reason")
+    assert m.Observation.of(7, 7, replace(obs, quality=unflagged)).mismatch is False
+    # Written before the fields existed: no mismatch, no reason.
+    old = b'{"stamp_ns":7,"seq":0,"image_stamp_ns":7,"y":[0.1,0.2,0.3],"bound":[0.01,0.01,0.01],"quality":{"amplitude":3.0}}'
+    legacy = m.decode(old, m.Observation)
+    assert legacy.mismatch is False and legacy.mismatch_reason == "" and legacy.quality == {"amplitude": 3.0}
