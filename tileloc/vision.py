@@ -113,6 +113,10 @@ _SHADING_EDGE_PER_TILE = 0.2
 # A shadow edge must also bend the illumination by this much (Hessian norm, per tile²): a step
 # does by ~0.5–0.8 within half a tile of it, a lighting gradient not at all and vignetting little.
 _SHADING_CURVATURE_PER_TILE2 = 0.3
+# ...and be a step: the log light half a tile either side of it (grid removed) differs by this
+# (a shadow of brightness factor 0.6 or darker steps by ≥ 0.45; a grout line between tiles of one
+# level, by the tiles' shade differences, ≲ 0.05).
+_SHADING_STEP = 0.2
 # Half-width of the band dropped about a shadow edge's centre line: its penumbra (up to 20 px in
 # the robustness set), the blur and the derivative kernels stay within it.
 _SHADING_EDGE_HALF_WIDTH_TILES = 0.4
@@ -457,6 +461,28 @@ class TileObserver:
         ahead = cv2.remap(grad, xx + nx, yy + ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         behind = cv2.remap(grad, xx - nx, yy - ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         ridge = cand & (grad >= ahead) & (grad >= behind)
+        if not ridge.any():
+            return jf
+        # A shadow edge is a step: the light differs on its two sides. A grout line is a dip
+        # between tiles of one level, but where the window is cut by the frame's border (a small
+        # view sees few lines, so the lines on the far side do not balance it) a thick line's
+        # own slope and bend pass the tests above, and its dropped band cuts the line as a fold
+        # band's edge does, a bias no bound covers. So the levels half a tile either side of the
+        # ridge are compared on the frame without its grid: an opening then a closing (light,
+        # then dark lines narrower than the element go; a median leaves the crossings) replaces
+        # each grout line by the tiles' level and keeps a step where it is.
+        k_el = max(3, 2 * int(0.375 * p_low) + 1)  # ~¾ tile: lines up to ~⅓ tile wide go
+        el = np.ones((k_el, k_el), np.uint8)
+        flat = cv2.morphologyEx(cv2.morphologyEx(low, cv2.MORPH_OPEN, el), cv2.MORPH_CLOSE, el)
+        flat = cv2.LUT(flat, _LOG_LUT)
+        half = np.float32(0.5 * p_low)
+        far = cv2.remap(
+            flat, xx + half * nx, yy + half * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        near = cv2.remap(
+            flat, xx - half * nx, yy - half * ny, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        ridge &= cv2.absdiff(far, near) > _SHADING_STEP
         r = 2 * int(math.ceil(_SHADING_EDGE_HALF_WIDTH_TILES * p_low)) + 1
         edge = cv2.dilate(ridge.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r)))
         if edge.any():

@@ -196,3 +196,29 @@ def test_uneven_light_brightens_the_specular_spot_and_darkens_the_corners() -> N
     spot_v = int(round(cy - 0.05 * CAM.px_per_tile / spec.size_m))  # 5 cm forward = image up
     assert gain[spot_v - 3 : spot_v + 4, int(cx) - 3 : int(cx) + 4].mean() > 1.25
     assert gain[:20, :20].mean() < 0.75  # vignetting
+
+
+@pytest.mark.parametrize(
+    ("floor_rng", "pose"),
+    [
+        (0, (36.526278092739446, 42.51000177246796, 1.2935276708180168)),
+        (38, (28.23542917528711, 33.775988260932905, 4.407250430463631)),
+    ],
+)
+def test_texel_floor_lines_are_no_shadow_edge(floor_rng: int, pose: tuple[float, float, float]) -> None:
+    """Two views of the texel floor (256×384, thick dark lines near the frame's border, no shadow,
+    no line of the frame off the lattice) whose lines passed the shadow-edge tests: the dropped
+    band cut a line and the error reached 2.8 and 1.04 times the bound. A shadow edge is a step
+    in the light, a line is not: nothing is masked and the bound holds."""
+    from tileloc.robustness import DEFAULT_LINE_TOL_TILES, DEFAULT_SCALE_TOL, sample_case
+
+    case = replace(sample_case("texel_floor", np.random.default_rng(floor_rng)), pose=pose)
+    assert not case.outside_tolerances()
+    img = render(case.pose, case.render_camera, case.floor, case.effects, np.random.default_rng(0))
+    ob = TileObserver(case.model_camera, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL)
+    ob.observe(img)  # the second frame folds at the first one's measured scale, as a stream does
+    obs = ob.observe(img)
+    assert obs is not None
+    assert obs.quality["shaded_fraction"] == 0.0
+    e = component_errors(obs.y, canonicalize(case.pose))
+    assert all(abs(e[i]) <= obs.bound[i] for i in range(3)), (e, obs.bound)
