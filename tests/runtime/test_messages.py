@@ -169,3 +169,7 @@ def test_observation_carries_the_vision_mismatch_flag_and_its_figures() -> None:
     old = b'{"stamp_ns":7,"seq":0,"image_stamp_ns":7,"y":[0.1,0.2,0.3],"bound":[0.01,0.01,0.01],"quality":{"amplitude":3.0}}'
     legacy = m.decode(old, m.Observation)
     assert legacy.mismatch is False and legacy.mismatch_reason == "" and legacy.quality == {"amplitude": 3.0}
+    # Written while the flag rode in quality as a number: it lands in its field.
+    interim = old.replace(b'"amplitude":3.0', b'"amplitude":3.0,"mismatch":1.0')
+    lifted = m.decode(interim, m.Observation)
+    assert lifted.mismatch is True and lifted.quality == {"amplitude": 3.0}
