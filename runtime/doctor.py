@@ -322,7 +322,7 @@ def vision_check(snap: Snapshot, px_per_tile: float, scale_tol: float) -> Check:
                 f"the camera sees tiles {off:+.1%} off camera.px_per_tile (tolerance {scale_tol:.0%}): "
                 "recalibrate (`tileloc calibrate`) or check the camera's mount height"
             )
-    mismatch = [o for _, o in snap.observations if o.quality.get("mismatch")]
+    mismatch = [o for _, o in snap.observations if o.mismatch]
     if mismatch:
         parts.append(f"{len(mismatch)} frames flagged mismatch")
     return Check(name="vision", ok=ok, detail=", ".join(parts), hint=hint)
