@@ -408,17 +408,7 @@ class LocalizerNode(Node):
                 )
             self.ctx.publish(
                 "state/observation",
-                m.Observation(
-                    stamp_ns=msg.stamp_ns,
-                    image_stamp_ns=msg.stamp_ns,
-                    y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
-                    bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
-                    quality={
-                        k: float(v)
-                        for k, v in obs.quality.items()
-                        if _finite_number(v) or isinstance(v, bool)
-                    },
-                ),
+                m.Observation.of(msg.stamp_ns, msg.stamp_ns, obs),
             )
             status = self.loc.on_observation(msg.stamp_ns, obs.y, obs.bound, mismatch=mismatch)
             self._account("observation", status)
