@@ -90,4 +90,9 @@ def test_record_replay_eval_reproduces_the_runs_metrics(tmp_path: Path) -> None:
     a, b = _eval(original), _eval(replayed)
     accuracy = {k for k in a if "latency" not in k}  # log times are the replay's wall clock
     assert accuracy and a["frames"] > 60
-    assert {k: b[k] for k in accuracy} == pytest.approx({k: a[k] for k in accuracy}, rel=1e-9, nan_ok=True)
+    # A figure a short run cannot give (tracking_rms_mm of 4 s) is None in both: compared exactly, since
+    # pytest.approx rejects None inside a mapping (pytest >= 9.x raises TypeError on it).
+    undefined = {k for k in accuracy if a[k] is None}
+    assert {k: b[k] for k in undefined} == {k: None for k in undefined}
+    numeric = accuracy - undefined
+    assert {k: b[k] for k in numeric} == pytest.approx({k: a[k] for k in numeric}, rel=1e-9, nan_ok=True)
