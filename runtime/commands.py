@@ -10,7 +10,7 @@ import signal
 import sys
 import time
 
-from tileloc.runtime.cli import Command
+from tileloc.runtime.cli import Command, DeprecatedOption
 from tileloc.runtime.config import config_from_args, dump_yaml
 
 
@@ -131,7 +131,7 @@ def _echo(args: argparse.Namespace) -> int:
 
     bus.subscribe(expr, on_payload)
     seen = 0
-    deadline = time.monotonic() + args.timeout if args.timeout else None
+    deadline = time.monotonic() + args.duration if args.duration else None
     try:
         while args.count == 0 or seen < args.count:
             left = None if deadline is None else deadline - time.monotonic()
@@ -162,7 +162,8 @@ def _echo_args(p: argparse.ArgumentParser) -> None:
         "key", help="key path under tileloc/<robot_id>/ (wildcards allowed: health/*), or a full key"
     )
     p.add_argument("-n", "--count", type=int, default=0, help="stop after N messages (default: run until ^C)")
-    p.add_argument("--timeout", type=float, default=0.0, help="stop after S seconds")
+    p.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds")
+    p.add_argument("--timeout", type=float, dest="duration", action=DeprecatedOption, replacement="--duration")
     p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the router (default 5)")
 
 
@@ -190,3 +191,21 @@ def _config(args: argparse.Namespace) -> int:
 
 
 CONFIG = Command(help="print the effective configuration (defaults, file, --set) as YAML", run=_config)
+
+
+def _completion(args: argparse.Namespace) -> int:
+    import argcomplete
+
+    print(argcomplete.shellcode(["tileloc"], shell=args.shell))
+    return 0
+
+
+def _completion_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("shell", choices=["bash", "zsh"], help="the shell to complete in")
+
+
+COMPLETION = Command(
+    help="print the shell completion script (bash or zsh): eval \"$(tileloc completion bash)\"",
+    run=_completion,
+    add_arguments=_completion_args,
+)

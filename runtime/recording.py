@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import base64
 import json
-from collections.abc import Iterator
-from dataclasses import dataclass
+import struct
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any, Literal
@@ -34,10 +35,12 @@ from typing import IO, Any, Literal
 import cv2
 import msgspec
 import numpy as np
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from tileloc.runtime import messages as m
+from tileloc.runtime.cli import UserError
 from tileloc.runtime.keys import PREFIX, message_type
 
 ImageFormat = Literal["png", "jpeg", "raw"]
@@ -288,12 +291,46 @@ def _image_payload(data: bytes, fmt: str) -> bytes:
     return payload
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(UserError, ValueError):
+    """A file that is not a readable MCAP recording (wrong format, truncated, unreadable)."""
+
+
+def check_mcap(path: str | Path) -> None:
+    """Raise RecordingError, in one sentence, unless `path` starts like an MCAP file.
+
+    Checked before a command connects or starts work, so `tileloc eval README.md` says what is
+    wrong at once instead of failing deep in the reader.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise RecordingError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if head != MCAP_MAGIC:
+        raise RecordingError(
+            f"{path} is not an MCAP recording (it does not start with the MCAP magic bytes); "
+            "`tileloc record` and `tileloc sim --record` write them"
+        )
+
+
 def read_mcap(path: str | Path, keys: set[str] | None = None, *, images: bool = True) -> Iterator[Record]:
     """The recorded messages in log-time order, as the runtime's wire payloads.
 
     `keys`: only these keys (as written); `images=False` skips image channels without decoding
-    them (eval does not need pixels, and decoding PNG is the slow part of reading).
+    them (eval does not need pixels, and decoding PNG is the slow part of reading). A file that
+    is not MCAP, or breaks off, raises RecordingError.
     """
+    check_mcap(path)
+    try:
+        yield from _read_mcap(path, keys, images)
+    except (McapError, struct.error, EOFError) as exc:
+        raise RecordingError(f"{path}: damaged MCAP recording ({type(exc).__name__}: {exc})") from None
+
+
+def _read_mcap(path: str | Path, keys: set[str] | None, images: bool) -> Iterator[Record]:
     with open(path, "rb") as f:
         reader = make_reader(f)
         image_fmt: dict[int, str] = {}
@@ -323,3 +360,84 @@ def read_mcap(path: str | Path, keys: set[str] | None = None, *, images: bool = 
             else:
                 payload = bytes(message.data)
             yield Record(channel.topic, payload, enc, int(message.log_time))
+
+
+# -- summary (`tileloc info`) --------------------------------------------------------------------
+@dataclass
+class KeyInfo:
+    """One recorded key: how many messages, their total size (bytes of MCAP data), schema."""
+
+    key: str
+    schema: str
+    encoding: str
+    count: int = 0
+    size_B: int = 0
+
+
+@dataclass
+class McapInfo:
+    """What `tileloc info` shows of a recording, like `ros2 bag info`."""
+
+    path: str
+    file_size_B: int
+    start_ns: int | None = None
+    end_ns: int | None = None
+    keys: dict[str, KeyInfo] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    summary_present: bool = True  # False: a file whose writer did not finish (read to its end)
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+    @property
+    def messages(self) -> int:
+        return sum(k.count for k in self.keys.values())
+
+    def rate_hz(self, key: str) -> float | None:
+        n, d = self.keys[key].count, self.duration_s
+        return (n - 1) / d if n > 1 and d > 0 else None
+
+
+def inspect_mcap(path: str | Path, progress: Callable[[int, int | None], None] | None = None) -> McapInfo:
+    """Read every message's size and time (not its content) into an McapInfo.
+
+    `progress(messages_read, total_or_None)` is called as it goes (a large recording takes a while).
+    """
+    check_mcap(path)
+    info = McapInfo(str(path), Path(path).stat().st_size)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            total = None
+            if summary is None:
+                info.summary_present = False
+            else:
+                if summary.statistics is not None:
+                    total = summary.statistics.message_count
+                for ch in summary.channels.values():
+                    schema = summary.schemas.get(ch.schema_id)
+                    enc = ch.metadata.get("tileloc_encoding", ch.message_encoding)
+                    info.keys[ch.topic] = KeyInfo(ch.topic, schema.name if schema else "(none)", enc)
+            for rec in reader.iter_metadata():
+                info.metadata[rec.name] = dict(rec.metadata)
+            n = 0
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                k = info.keys.get(channel.topic)
+                if k is None:
+                    enc = channel.metadata.get("tileloc_encoding", channel.message_encoding)
+                    k = info.keys[channel.topic] = KeyInfo(channel.topic, schema.name if schema else "(none)", enc)
+                k.count += 1
+                k.size_B += len(message.data)
+                t = int(message.log_time)
+                info.start_ns = t if info.start_ns is None else min(info.start_ns, t)
+                info.end_ns = t if info.end_ns is None else max(info.end_ns, t)
+                n += 1
+                if progress is not None and n % 1000 == 0:
+                    progress(n, total)
+    except (McapError, struct.error, EOFError) as exc:
+        raise RecordingError(f"{path}: damaged MCAP recording ({type(exc).__name__}: {exc})") from None
+    return info

@@ -141,14 +141,18 @@ def _hz(args: argparse.Namespace) -> int:
     bus.subscribe(key_expr(config, args.key), on_payload)
     stop = _Stopper(args.duration)
     windows = 0
+    seen = 0
     try:
         while not stop.done():
             stats: dict[str, RateStats] = {}
             for t, k, size in _drain(inbox, stop, time.monotonic() + args.window):
                 stats.setdefault(_path(config, k), RateStats()).add(t, size)
+                seen += 1
+                if args.count and seen >= args.count:
+                    break
             windows += 1
             _print_hz(stats, args.json)
-            if args.count and windows >= args.count:
+            if (args.count and seen >= args.count) or (args.reports and windows >= args.reports):
                 break
     finally:
         bus.close()
@@ -175,10 +179,32 @@ def _print_hz(stats: dict[str, RateStats], as_json: bool) -> None:
             print(f"{k}: {d['count']} message(s) in the window", flush=True)
 
 
+class _CountNote(argparse.Action):
+    """`hz -n N`: a message count now, as in echo and record; it counted reports until this
+    release. Said on stderr for one release, so a script relying on the old meaning learns why."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        print(
+            f"{parser.prog}: {option_string} now counts messages, as in echo and record (it counted "
+            "reports before this release: --reports N for that)",
+            file=sys.stderr,
+        )
+        setattr(namespace, self.dest, values)
+
+
 def _hz_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("key", help="key path (wildcards allowed: sensors/*, **) or a full key")
     p.add_argument("--window", type=float, default=1.0, help="seconds per report (default 1)")
-    p.add_argument("-n", "--count", type=int, default=0, help="stop after N reports")
+    p.add_argument(
+        "-n", "--count", type=int, default=0, action=_CountNote, help="stop after N messages (the last report partial)"
+    )
+    p.add_argument("--reports", type=int, default=0, metavar="N", help="stop after N reports (windows)")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds")
     p.add_argument("--json", action="store_true", help="one JSON object per report")
     _common(p)
@@ -387,7 +413,7 @@ def replay(
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from tileloc.runtime.recording import key_path, read_mcap
+    from tileloc.runtime.recording import check_mcap, key_path, read_mcap
 
     config = config_from_args(args)
     include = set(args.keys) if args.keys else None
@@ -401,6 +427,7 @@ def _replay(args: argparse.Namespace) -> int:
         # Replaying recorded wheel commands into a live robot would drive it: opt in only.
         return args.include_cmd or not path.startswith("cmd/")
 
+    check_mcap(args.file)  # before connecting: a wrong file is said at once, in one line
     records = (r for r in read_mcap(args.file, images=not args.no_images) if wanted(key_path(r.key)))
     bus = _open_bus(config, args.wait, "replay")
     if bus is None:
@@ -440,4 +467,110 @@ REPLAY = Command(
     help="re-publish an MCAP recording on Zenoh at its recorded timing (or --speed X)",
     run=_replay,
     add_arguments=_replay_args,
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# tileloc info
+
+
+def _human_size(n_bytes: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n_bytes < 1024 or unit == "GiB":
+            return f"{n_bytes:.0f} {unit}" if unit == "B" else f"{n_bytes:.1f} {unit}"
+        n_bytes /= 1024
+    return f"{n_bytes:.1f} GiB"
+
+
+def _iso(t_ns: int | None) -> str:
+    if t_ns is None:
+        return "—"
+    import datetime as dt
+
+    stamp = dt.datetime.fromtimestamp(t_ns / 1e9, tz=dt.UTC)
+    # A fast (lockstep) run's log times start near 0: simulated seconds, not a date.
+    return stamp.isoformat(timespec="milliseconds") if t_ns > 10**17 else f"{t_ns / 1e9:.3f} s (simulated clock)"
+
+
+def info_dict(info: Any) -> dict[str, Any]:
+    """`tileloc info --json`: the McapInfo as plain JSON."""
+    return {
+        "path": info.path,
+        "file_size_B": info.file_size_B,
+        "duration_s": info.duration_s,
+        "start_ns": info.start_ns,
+        "end_ns": info.end_ns,
+        "messages": info.messages,
+        "finished": info.summary_present,
+        "metadata": info.metadata,
+        "keys": [
+            {
+                "key": k.key,
+                "count": k.count,
+                "rate_hz": info.rate_hz(k.key),
+                "schema": k.schema,
+                "encoding": k.encoding,
+                "size_B": k.size_B,
+            }
+            for k in sorted(info.keys.values(), key=lambda k: k.key)
+        ],
+    }
+
+
+def format_info(info: Any) -> str:
+    lines = [
+        f"Files:     {info.path}",
+        f"Size:      {_human_size(info.file_size_B)}",
+        f"Duration:  {info.duration_s:.3f} s",
+        f"Start:     {_iso(info.start_ns)}",
+        f"End:       {_iso(info.end_ns)}",
+        f"Messages:  {info.messages}",
+    ]
+    if not info.summary_present:
+        lines.append("Note:      no summary section (the writer did not finish): read to the file's end")
+    keys = sorted(info.keys.values(), key=lambda k: k.key)
+    width = max((len(k.key) for k in keys), default=3)
+    schema_w = max((len(k.schema) for k in keys), default=6)
+    lines.append("Keys:")
+    for k in keys:
+        rate = info.rate_hz(k.key)
+        lines.append(
+            f"  {k.key:<{width}}  {k.count:>8} msgs  {'—' if rate is None else f'{rate:8.2f} Hz':>11}  "
+            f"{k.schema:<{schema_w}}  {_human_size(k.size_B):>10}"
+        )
+    if info.metadata:
+        lines.append("Metadata:")
+        for name, values in sorted(info.metadata.items()):
+            lines.append(f"  {name}: " + ", ".join(f"{a}={b}" for a, b in sorted(values.items())))
+    return "\n".join(lines)
+
+
+def _info(args: argparse.Namespace) -> int:
+    from tileloc.runtime.progress import Progress, StatusLine
+    from tileloc.runtime.recording import check_mcap, inspect_mcap
+
+    check_mcap(args.file)
+    bar = Progress("reading", None, StatusLine(enabled=args.quiet <= 0))
+
+    def progress(done: int, total: int | None) -> None:
+        bar.total, bar.done = total, done
+        bar.show(args.file)
+
+    try:
+        info = inspect_mcap(args.file, progress)
+    finally:
+        bar.close()
+    print(json.dumps(info_dict(info)) if args.json else format_info(info))
+    return 0
+
+
+def _info_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE.mcap", help="an MCAP recording (tileloc record, tileloc sim --record)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+INFO = Command(
+    help="what a recording holds: duration, start/end, every key's count, rate, schema and size, metadata",
+    run=_info,
+    add_arguments=_info_args,
 )

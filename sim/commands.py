@@ -6,9 +6,11 @@ import argparse
 import json
 import os
 import sys
+import time
 from typing import Any
 
-from tileloc.runtime.cli import Command
+from tileloc.runtime.cli import Command, UserError
+from tileloc.runtime.progress import StatusLine
 
 # OpenCV's own thread pool (its pthreads backend, the one opencv-python ships) reads this once, when
 # cv2 loads: how many times a worker thread polls for the next parallel loop before it sleeps.
@@ -77,14 +79,32 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         help="real time: connect to a running router (`tileloc router`, at zenoh.connect) instead of hosting one",
     )
     p.add_argument("--json", action="store_true", help="print the run's metrics as one JSON object")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def warm_vision_kernels(line: StatusLine) -> None:
+    """Compile the vision's kernels here, first, when numba's cache has none: said, not silent.
+
+    In real time the localizer's process would otherwise spend that time at its start, the status
+    line showing nothing but "starting"; compiled here, it loads them from the cache.
+    """
+    from tileloc import vision_kernels
+
+    if not vision_kernels.cache_is_cold():
+        return
+    line.note(
+        f"tileloc sim: compiling vision kernels, once, ~{vision_kernels.COMPILE_ESTIMATE_S} s "
+        "(cached for every later run)"
+    )
+    t0 = time.monotonic()
+    vision_kernels.warm_up()
+    line.note(f"tileloc sim: vision kernels compiled in {time.monotonic() - t0:.0f} s")
 
 
 def _run_sim(args: argparse.Namespace) -> int:
     if args.fast:
         spin_opencv_workers()
     from tileloc.sim import eval as ev
-    from tileloc.sim.run import node_set, print_progress, run_fast, run_realtime
+    from tileloc.sim.run import SimWatch, node_set, run_fast, run_realtime
     from tileloc.sim.scenario import sim_config
 
     overrides = list(args.overrides or [])
@@ -94,37 +114,63 @@ def _run_sim(args: argparse.Namespace) -> int:
         args.scenario or "default", args.config, overrides, duration_s=args.duration, seed=args.seed
     )
     names, notes = node_set(config)
+    line = StatusLine(enabled=args.quiet <= 0)
     for note in notes:
-        print(f"tileloc sim: {note}", file=sys.stderr)
-    progress = None if args.quiet else print_progress
+        line.note(f"tileloc sim: {note}")
+    if "localizer" in names:
+        warm_vision_kernels(line)
+    watch = SimWatch()
     rec_kwargs: dict[str, Any] = {
         "image_every": args.record_images_every,
         "image_format": args.record_image_format,
     }
-    if args.fast:
-        log = ev.Log()
-        result = run_fast(config, args.record, progress=progress, tap=log.tap, names=names, **rec_kwargs)
-        figures: dict[str, Any] = ev.metrics(log)
-        figures["real_time_factor"] = round(result.real_time_factor, 2)
-        figures["nodes"] = ",".join(result.nodes)
-    else:
-        # Real time is interactive: without --duration it runs until Ctrl-C.
-        rc = run_realtime(
-            config,
-            args.record,
-            progress=progress,
-            verbose=args.verbose,
-            names=names,
-            duration_s=args.duration,
-            router=not args.no_router,
-            **rec_kwargs,
-        )
-        if rc:
-            return rc
-        if not args.record:
-            return 0
-        figures = ev.metrics(ev.load_log(args.record))
-        figures["nodes"] = ",".join(names)
+
+    last = [0.0, 0.0, 0.0]  # the latest (sim_s, duration_s, wall_s): the closing status line's
+
+    def progress(sim_s: float, duration_s: float, wall_s: float) -> None:
+        last[:] = sim_s, duration_s, wall_s
+        if line.due():
+            line.update(watch.text(sim_s, duration_s, wall_s, latency=not args.fast))
+
+    def final_line() -> None:
+        """The last state stays on screen (and ends a plain log), whatever the 10 s cadence showed."""
+        if watch.last is not None:
+            line.close(watch.text(*last, latency=not args.fast))
+
+    def starting(wanted: list[str], alive: set[str]) -> None:
+        if line.due():
+            waiting = ", ".join(n for n in wanted if n not in alive)
+            line.update(f"starting {len(wanted)} node processes: {len(alive & set(wanted))} up, waiting for {waiting}")
+
+    try:
+        if args.fast:
+            result = run_fast(config, args.record, progress=progress, tap=watch.tap, names=names, **rec_kwargs)
+            final_line()
+            figures: dict[str, Any] = ev.metrics(watch.log)
+            figures["real_time_factor"] = round(result.real_time_factor, 2)
+            figures["nodes"] = ",".join(result.nodes)
+        else:
+            # Real time is interactive: without --duration it runs until Ctrl-C. The figures come
+            # from this process's own subscriptions (the sim has the truth): no recording needed.
+            rc = run_realtime(
+                config,
+                args.record,
+                progress=progress,
+                verbose=args.verbose,
+                names=names,
+                duration_s=args.duration,
+                router=not args.no_router,
+                watch=watch,
+                starting=starting,
+                **rec_kwargs,
+            )
+            final_line()
+            if rc:
+                return rc
+            figures = ev.metrics(watch.log)
+            figures["nodes"] = ",".join(names)
+    finally:
+        line.close()
     figures["scenario"] = config.sim.scenario
     figures["seed"] = config.sim.seed
     print(json.dumps(figures) if args.json else ev.format_table(figures))
@@ -138,7 +184,8 @@ SIM = Command(
     description=(
         "Run the simulated Saturn with the real nodes (sim, can, localizer, controller). Real time: every "
         "node its own process over Zenoh. --fast: the same handlers in one process on a simulated clock, "
-        "deterministic for a seed. Prints the accuracy figures at the end (real time: with --record)."
+        "deterministic for a seed. A status line shows the estimate against the truth while it runs; the "
+        "accuracy figures are printed at the end."
     ),
 )
 
@@ -154,6 +201,8 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     try:
         log = ev.load_log(args.file)
+    except UserError:
+        raise  # said by the CLI in its own words, exit 2
     except (OSError, ValueError) as exc:
         print(f"tileloc eval: cannot read {args.file}: {exc}", file=sys.stderr)
         return 2

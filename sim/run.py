@@ -8,6 +8,7 @@ their registered names, exactly as `tileloc up` does, so the sim uses whatever i
 from __future__ import annotations
 
 import asyncio
+import bisect
 import logging
 import math
 import os
@@ -15,6 +16,7 @@ import queue
 import sys
 import threading
 import time
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,17 +25,103 @@ from typing import Any
 import msgspec
 
 from tileloc.runtime.config import Config
-from tileloc.runtime.keys import KEYS, key
+from tileloc.runtime.keys import KEYS, key, message_type
 from tileloc.runtime.lockstep import Lockstep
-from tileloc.runtime.messages import IMAGE, JSON
+from tileloc.runtime.messages import IMAGE, JSON, Estimate, Truth, decode
 from tileloc.runtime.node import Node, keep_freed_memory, resolve_node
+from tileloc.runtime.progress import format_duration
 from tileloc.runtime.recording import McapWriter, key_path
+from tileloc.sim import eval as ev
 from tileloc.sim.canbus import lockstep_clock
 from tileloc.sim.nodes import NS, SimNode, attach_lockstep
 
 log = logging.getLogger("tileloc.sim")
 
 Progress = Callable[[float, float, float], None]  # (sim_s, duration_s, wall_s)
+
+
+class SimWatch:
+    """What `tileloc sim` shows while it runs, and the Log its closing figures come from.
+
+    Fed every message of `ev.Log.KEYS` (a Lockstep tap in fast mode; Zenoh subscriptions in the
+    sim command's own process in real time), it keeps the run's Log and, for the status line, the
+    latest estimate scored against the truth at the estimate's stamp: the simulator has the truth,
+    so the figures need no recording.
+    """
+
+    TRUTH_KEPT = 512  # ~5 s of truth at 100 Hz: an estimate's stamp is at most a frame old
+
+    def __init__(self) -> None:
+        self.log = ev.Log()
+        self._truth: deque[Truth] = deque(maxlen=self.TRUTH_KEPT)
+        self.status_counts: Counter[str] = Counter()
+        self.last: Estimate | None = None
+        self.error_mm: float | None = None
+        self.latency_ms: float | None = None
+        self.rejected = 0  # payloads that did not decode (counted, never fatal)
+
+    def add(self, path: str, msg: Any, log_time_ns: int) -> None:
+        self.log.add(path, msg, log_time_ns)
+        if path == "sim/truth":
+            self._truth.append(msg)
+        elif path == "state/estimate":
+            self.last = msg
+            self.status_counts[msg.status] += 1
+            if msg.image_stamp_ns and msg.published_ns:
+                self.latency_ms = (msg.published_ns - msg.image_stamp_ns) / 1e6
+            truth = self._truth_at(msg.stamp_ns)
+            if truth is not None:
+                self.error_mm = math.hypot(msg.x_m - truth[0], msg.y_m - truth[1]) * 1e3
+
+    def tap(self, path: str, msg: Any, _payload: bytes, _encoding: str, t_ns: int) -> None:
+        """As a Lockstep tap."""
+        if path in ev.Log.KEYS:
+            self.add(path, msg, t_ns)
+
+    def on_sample(self, full_key: str, payload: bytes) -> None:
+        """As a Zenoh subscriber (receive time on the wall clock, as the recorder logs it)."""
+        path = key_path(full_key)
+        try:
+            msg = decode(payload, message_type(path))
+        except Exception:  # a malformed message is counted, not fatal to the run
+            self.rejected += 1
+            return
+        self.add(path, msg, time.time_ns())
+
+    def _truth_at(self, t_ns: int) -> tuple[float, float] | None:
+        """(x, y) of the truth at `t_ns`, interpolated between the two samples around it."""
+        truth = list(self._truth)
+        stamps = [t.stamp_ns for t in truth]
+        i = bisect.bisect_left(stamps, t_ns)
+        if i < len(truth) and stamps[i] == t_ns:
+            return truth[i].x_m, truth[i].y_m
+        if i == 0 or i == len(truth):
+            return None
+        a, b = truth[i - 1], truth[i]
+        if b.stamp_ns - a.stamp_ns > 100_000_000:  # a gap: the line between is not the path
+            return None
+        f = (t_ns - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
+        return a.x_m + f * (b.x_m - a.x_m), a.y_m + f * (b.y_m - a.y_m)
+
+    def text(self, sim_s: float, duration_s: float, wall_s: float, *, latency: bool = True) -> str:
+        """The status line: sim time, estimate status, set width, error, latency, lost/ambiguous."""
+        until = "until Ctrl-C" if math.isinf(duration_s) else f"/ {format_duration(duration_s)}"
+        parts = [f"sim {sim_s:6.1f} s {until}"]
+        if wall_s > 0 and abs(sim_s - wall_s) > 0.05 * max(wall_s, 1.0):
+            parts.append(f"×{sim_s / wall_s:.1f} real time")
+        e = self.last
+        if e is None:
+            parts.append("no estimate yet")
+        else:
+            width_mm = max(e.hull[0][1] - e.hull[0][0], e.hull[1][1] - e.hull[1][0]) * 1e3
+            parts.append(e.status)
+            parts.append(f"set {width_mm:.2f} mm" if e.status != "lost" else "set —")
+            parts.append("err —" if self.error_mm is None else f"err {self.error_mm:.2f} mm")
+        if latency:
+            parts.append("latency —" if self.latency_ms is None else f"latency {self.latency_ms:.1f} ms")
+        parts.append(f"lost {self.status_counts['lost']}")
+        parts.append(f"ambiguous {self.status_counts['ambiguous']}")
+        return "  ".join(parts)
 
 
 def _registered(name: str) -> bool:
@@ -136,7 +224,7 @@ def run_fast(
     image_every: int = 1,
     image_format: str = "png",
     progress: Progress | None = None,
-    progress_every_s: float = 10.0,
+    progress_every_s: float = 0.5,
     tap: Callable[[str, Any, bytes, str, int], None] | None = None,
     names: list[Any] | None = None,
 ) -> FastResult:
@@ -164,13 +252,14 @@ def run_fast(
     duration_s = config.sim.duration_s
     wall0 = time.perf_counter()
     try:
-        t = 0.0
-        while t < duration_s:
-            step = min(progress_every_s, duration_s - t)
-            ls.run_for(step)
-            t += step
+        # In chunks of `progress_every_s` of simulated time, for the status line; the events run
+        # are the same whatever the chunking (run_until processes every event up to its target).
+        start_ns, end_ns = ls.now_ns, ls.now_ns + int(round(duration_s * NS))
+        step_ns = max(1, int(round(progress_every_s * NS)))
+        while ls.now_ns < end_ns:
+            ls.run_until(min(ls.now_ns + step_ns, end_ns))
             if progress is not None:
-                progress(t, duration_s, time.perf_counter() - wall0)
+                progress((ls.now_ns - start_ns) / NS, duration_s, time.perf_counter() - wall0)
     finally:
         ls.stop()
         if writer is not None:
@@ -259,11 +348,16 @@ def run_realtime(
     startup_timeout_s: float = 60.0,
     duration_s: float | None = None,
     router: bool = True,
+    watch: SimWatch | None = None,
+    starting: Callable[[list[str], set[str]], None] | None = None,
+    tick_s: float = 0.5,
 ) -> int:
     """Every node its own process under the Supervisor (which hosts the router, unless `router` is
     False: then everyone, the recorder too, is a client of a router already running, as on the robot).
 
     Runs for `duration_s` from the moment every node reported health, or until Ctrl-C (None).
+    `watch` is fed the keys of its Log from this process's own session; `starting(names, alive)`
+    is called while the nodes come up, `progress` every `tick_s` once they are.
     """
     from tileloc.runtime.supervisor import Supervisor
     from tileloc.runtime.zenoh_session import ZenohBus, open_session
@@ -288,12 +382,17 @@ def run_realtime(
                     bus, config.robot.id, record, image_every=image_every, image_format=image_format
                 )
             # The run starts when every node says it is alive (process start-up takes seconds).
+            if watch is not None:
+                for path in ev.Log.KEYS:
+                    bus.subscribe(key(config.robot.id, path), watch.on_sample)
             alive: set[str] = set()
             bus.subscribe(key(config.robot.id, "health/*"), lambda k, _p: alive.add(k.rpartition("/")[2]))
             wait0 = time.monotonic()
             while not set(names) <= alive and time.monotonic() - wait0 < startup_timeout_s:
                 if sup_task.done():
                     return sup_task.result() or 1
+                if starting is not None:
+                    starting(names, alive)
                 await asyncio.sleep(0.1)
             missing = sorted(set(names) - alive)
             if missing:
@@ -308,7 +407,7 @@ def run_realtime(
             while (elapsed := time.monotonic() - t0) < end_s:
                 if sup_task.done():  # Ctrl-C / SIGTERM: the supervisor stopped the nodes
                     return int(sup_task.result() or 0)
-                await asyncio.sleep(min(1.0, end_s - elapsed))
+                await asyncio.sleep(min(tick_s, end_s - elapsed))
                 if progress is not None:
                     now_s = min(time.monotonic() - t0, end_s)
                     progress(now_s, end_s, now_s)
@@ -324,17 +423,4 @@ def run_realtime(
     return asyncio.run(main())
 
 
-def print_progress(sim_s: float, duration_s: float, wall_s: float) -> None:
-    rtf = sim_s / wall_s if wall_s > 0 else float("inf")
-    print(
-        f"\rsim {sim_s:7.1f} s {'until Ctrl-C' if math.isinf(duration_s) else f'/ {duration_s:.0f} s'}"
-        f"   ×{rtf:5.1f} real time",
-        end="",
-        file=sys.stderr,
-        flush=True,
-    )
-    if sim_s >= duration_s:
-        print(file=sys.stderr)
-
-
-__all__ = ["NS", "FastResult", "node_set", "run_fast", "run_realtime", "build_lockstep", "print_progress"]
+__all__ = ["NS", "FastResult", "SimWatch", "node_set", "run_fast", "run_realtime", "build_lockstep"]

@@ -553,6 +553,26 @@ def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
 
 
 _WARM = False
+# What a cold compile of every kernel takes on a 2-core machine, order of magnitude (the status
+# line says it before the wait; the measured time follows it).
+COMPILE_ESTIMATE_S = 20
+
+
+def cache_is_cold() -> bool:
+    """True when `warm_up()` will compile rather than load: an entry kernel has no cached machine
+    code for this source (none yet, or the file changed since). Reads numba's cache index only;
+    where numba keeps no cache (or its layout is not the one known here) says False: no promise
+    of a wait that may not come."""
+    if _WARM:
+        return False
+    for fn in (orientation_sums, fold_families, robust_fit):
+        try:
+            if fn._cache._cache_file._load_index():
+                continue
+        except (AttributeError, OSError):
+            return False
+        return True
+    return False
 
 
 def warm_up() -> None:

@@ -85,7 +85,7 @@ def _tileloc(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str
 
 def test_hz_reports_rate_jitter_and_sizes(live: tuple[Publishers, list[str]]) -> None:
     pubs, args = live
-    done = _tileloc("hz", "sensors/compass", "--json", "--window=2", "-n", "2", *args)
+    done = _tileloc("hz", "sensors/compass", "--json", "--window=2", "--reports", "2", *args)
     assert done.returncode == 0, done.stderr
     last = json.loads(done.stdout.splitlines()[-1])["sensors/compass"]
     assert 15 < last["rate_hz"] < 25, last  # published at 20 Hz
