@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from tileloc.runtime.cli import Command
+from tileloc.runtime.progress import Progress, StatusLine
 from tileloc.vision import estimate_px_per_tile
 
 
@@ -43,13 +44,18 @@ def _load(path: str) -> np.ndarray:
 
 def _run(args: argparse.Namespace) -> int:
     estimates: dict[str, float | None] = {}
-    for path in args.images:
-        try:
-            img = _load(path)
-        except (FileNotFoundError, ValueError) as exc:
-            print(f"tileloc calibrate: {exc}", file=sys.stderr)
-            return 2
-        estimates[path] = estimate_px_per_tile(img, min_period_px=args.min_period_px)
+    # A status line for many images (one image is quick; its line would only flicker).
+    bar = Progress("calibrate", len(args.images), StatusLine(enabled=args.quiet <= 0 and len(args.images) > 1))
+    with bar:
+        for path in args.images:
+            try:
+                img = _load(path)
+            except (FileNotFoundError, ValueError) as exc:
+                bar.close()
+                print(f"tileloc calibrate: {exc}", file=sys.stderr)
+                return 2
+            estimates[path] = estimate_px_per_tile(img, min_period_px=args.min_period_px)
+            bar.advance(detail=path)
     found = [v for v in estimates.values() if v is not None]
     median = float(np.median(found)) if found else None
     spread = float(np.max(found) - np.min(found)) if len(found) > 1 else 0.0

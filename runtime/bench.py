@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any
 
-from tileloc.runtime.cli import Command
+from tileloc.runtime.cli import Command, add_verbosity_arguments
+from tileloc.runtime.progress import Progress, StatusLine
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,16 @@ class Bench:
     add_arguments: Callable[[argparse.ArgumentParser], None] = field(default=lambda parser: None)
     # Whether `run` reads --config/--set (args.config, args.overrides); if not, they are refused.
     uses_config: bool = False
+
+
+def progress_of(args: argparse.Namespace) -> Progress:
+    """The benchmark's status line (`tileloc bench` sets one; a silent one otherwise, as in tests).
+
+    A benchmark sets `.total` to its number of parts and calls `.advance(detail=...)` between
+    them, never inside a timed section.
+    """
+    bar = getattr(args, "progress", None)
+    return bar if bar is not None else Progress("bench", None, StatusLine(enabled=False))
 
 
 def _benches() -> dict[str, Any]:
@@ -69,12 +80,19 @@ def _run(args: argparse.Namespace) -> int:
         parser.add_argument("--seed", type=int)
     if "quick" not in known:
         parser.add_argument("--quick", action="store_true")
+    if "verbose_own" not in known:  # -v/-q after the benchmark's name too
+        add_verbosity_arguments(parser, suffix="_own")
     own = parser.parse_args(args.extra)
     merged = argparse.Namespace(**{**vars(args), **vars(own)})
+    quiet = merged.quiet + getattr(merged, "quiet_own", 0)
     if not bench.uses_config and (getattr(merged, "config", None) or getattr(merged, "overrides", None)):
         print(f"tileloc bench {args.name}: --config/--set are not used by this benchmark", file=sys.stderr)
         return 2
-    figures = bench.run(merged)
+    merged.progress = Progress(f"bench {args.name}", None, StatusLine(enabled=quiet <= 0))
+    try:
+        figures = bench.run(merged)
+    finally:
+        merged.progress.close()
     print(json.dumps(figures) if merged.json else format_table(figures))
     return 0
 

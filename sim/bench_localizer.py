@@ -24,7 +24,7 @@ from typing import Any
 from tileloc.geometry import canonicalize
 from tileloc.localizer import Localizer, LocalizerParams
 from tileloc.reference import codac_step
-from tileloc.runtime.bench import Bench
+from tileloc.runtime.bench import Bench, progress_of
 
 SIZE_M = 0.3
 DT_NS = 20_000_000
@@ -146,9 +146,14 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     seed = int(getattr(args, "seed", 1))
     steps = 300 if quick else 5000
     warmup = 100 if quick else 500
+    progress = progress_of(args)
+    progress.total = 3
     one = _run_localizer(seed, steps, warmup, spread_tiles=0.0)
+    progress.advance(detail="one hypothesis")
     sixteen = _run_localizer(seed, steps // 2, warmup, spread_tiles=4.0)
+    progress.advance(detail="16 hypotheses")
     base = _run_codac_baseline(seed, steps // 5)
+    progress.advance(detail="codac baseline")
     return {
         "median_us": one["median_us"],
         "p99_us": one["p99_us"],

@@ -14,7 +14,7 @@ import logging
 import time
 from typing import Any
 
-from tileloc.runtime.bench import Bench
+from tileloc.runtime.bench import Bench, progress_of
 
 
 def _one(config: Any, names: list[str] | None) -> dict[str, Any]:
@@ -54,9 +54,13 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     repeat = args.repeat if args.repeat else (1 if args.quick else 3)
     # Interleaved, so that a slow spell of a shared machine falls on both sets alike.
     runs: dict[str, list[dict[str, Any]]] = {"full": [], "sim_only": []}
-    for _ in range(repeat):
+    progress = progress_of(args)
+    progress.total = 2 * repeat
+    for i in range(repeat):
         runs["full"].append(_one(config, full_names))
+        progress.advance(detail=f"run {i + 1} of {repeat}: every node")
         runs["sim_only"].append(_one(config, sim_only))
+        progress.advance(detail=f"run {i + 1} of {repeat}: the simulator alone")
     figures: dict[str, Any] = {
         "scenario": args.scenario,
         "duration_s": duration_s,

@@ -21,7 +21,8 @@ import numpy as np
 
 from tileloc.geometry import canonicalize
 from tileloc.render import ROBUSTNESS_CONDITIONS, render, sample_case
-from tileloc.runtime.bench import Bench
+from tileloc.runtime.bench import Bench, progress_of
+from tileloc.runtime.progress import Progress
 from tileloc.vision import CameraModel, TileObserver, component_errors
 
 _REPEATS = 3
@@ -76,7 +77,7 @@ def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> d
     return out
 
 
-def _measure(method: str, per_condition: int, seed: int) -> dict[str, Any]:
+def _measure(method: str, per_condition: int, seed: int, progress: Progress | None = None) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     observers: dict[CameraModel, TileObserver] = {}
     rows: list[dict[str, Any]] = []
@@ -111,6 +112,8 @@ def _measure(method: str, per_condition: int, seed: int) -> dict[str, Any]:
                     ),
                 }
             rows.append(row)
+        if progress is not None:
+            progress.advance(detail=f"{method}: {cond}")
     return _summary(rows, times, len(rows))
 
 
@@ -118,8 +121,10 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     cv2.setNumThreads(1)
     frames = 8 if args.quick else args.frames
     hough_frames = 3 if args.quick else args.hough_frames
-    primary = _measure("primary", frames, args.seed)
-    hough = _measure("hough", hough_frames, args.seed)
+    progress = progress_of(args)
+    progress.total = 2 * len(ROBUSTNESS_CONDITIONS)
+    primary = _measure("primary", frames, args.seed, progress)
+    hough = _measure("hough", hough_frames, args.seed, progress)
     return {
         "primary": primary,
         "hough": hough,

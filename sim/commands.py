@@ -10,7 +10,7 @@ import time
 from typing import Any
 
 from tileloc.runtime.cli import Command, UserError
-from tileloc.runtime.progress import StatusLine
+from tileloc.runtime.progress import Progress, StatusLine
 
 # OpenCV's own thread pool (its pthreads backend, the one opencv-python ships) reads this once, when
 # cv2 loads: how many times a worker thread polls for the next parallel loop before it sleeps.
@@ -199,13 +199,21 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     from tileloc.sim import eval as ev
 
+    bar = Progress("eval: read", None, StatusLine(enabled=args.quiet <= 0))
+
+    def progress(n: int) -> None:
+        bar.done = n
+        bar.show(f"messages of {args.file}")
+
     try:
-        log = ev.load_log(args.file)
+        log = ev.load_log(args.file, progress)
     except UserError:
         raise  # said by the CLI in its own words, exit 2
     except (OSError, ValueError) as exc:
         print(f"tileloc eval: cannot read {args.file}: {exc}", file=sys.stderr)
         return 2
+    finally:
+        bar.close()
     if not log.truth:
         print(f"tileloc eval: {args.file} has no sim/truth: nothing to compare against", file=sys.stderr)
         return 2

@@ -25,6 +25,7 @@ mm in the figures):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -92,12 +93,16 @@ class Log:
         self.add(path, msg, t_ns)
 
 
-def load_log(path: str | Path) -> Log:
+def load_log(path: str | Path, progress: Callable[[int], None] | None = None) -> Log:
+    """The Log of a recording; `progress(messages_read)` every 1000 messages (a long run is minutes
+    of reading)."""
     log = Log()
-    for rec in read_mcap(path, images=False):
+    for n, rec in enumerate(read_mcap(path, images=False), 1):
         p = key_path(rec.key)
         if p in Log.KEYS:
             log.add(p, decode(rec.payload, message_type(p)), rec.log_time_ns)
+        if progress is not None and n % 1000 == 0:
+            progress(n)
     return log
 
 

@@ -183,3 +183,32 @@ def test_quiet_after_the_subcommand_silences_the_status_line(spelling: list[str]
     )
     assert done.returncode == 0, done.stderr[-3000:]
     assert not [ln for ln in done.stderr.splitlines() if ln.startswith("sim ")], done.stderr
+
+
+def test_long_commands_share_the_progress_line(tmp_path: os.PathLike[str]) -> None:
+    """calibrate on several images and a benchmark report their parts on the same helper's line."""
+    import math as _math
+
+    import cv2
+    import numpy as np
+
+    from tileloc.render import Effects, FloorModel, render
+    from tileloc.vision import CameraModel
+
+    rng = np.random.default_rng(3)
+    cam = CameraModel(640, 480, 90.0)
+    paths = []
+    for i in range(3):
+        pose = (rng.uniform(0, 1), rng.uniform(0, 1), rng.uniform(0, 2 * _math.pi))
+        img = render(pose, cam, FloorModel.with_grout_px(5.0, 90.0), Effects(noise_sigma=4.0), rng)
+        path = tmp_path / f"floor{i}.png"
+        assert cv2.imwrite(str(path), img)
+        paths.append(str(path))
+    cal = subprocess.run([*TILELOC, "calibrate", *paths], capture_output=True, text=True, timeout=120)
+    assert cal.returncode == 0, cal.stderr
+    assert "calibrate 3/3 (100 %)" in cal.stderr and "\r" not in cal.stderr
+    bench = subprocess.run([*TILELOC, "bench", "localizer", "--quick"], capture_output=True, text=True, timeout=300)
+    assert bench.returncode == 0, bench.stderr
+    assert "bench localizer 3/3 (100 %)" in bench.stderr and "median_us" in bench.stdout
+    quiet = subprocess.run([*TILELOC, "calibrate", "-q", *paths], capture_output=True, text=True, timeout=120)
+    assert quiet.returncode == 0 and "calibrate 3/3" not in quiet.stderr
