@@ -39,7 +39,8 @@ class StatusLine:
     `update(text)` shows the text if the last shown one is old enough (or `force`), `due()` says
     whether it would (so a caller can skip building an expensive text), `note(text)` prints a
     lasting line above the live one (shown even when disabled: notes are messages, not progress),
-    `close()` ends the live line. Disabled (`--quiet`): updates show nothing.
+    `close()` ends the live line. Disabled (`--quiet`): updates show nothing; `after_s`: nothing
+    shown before that (forced updates included), for work that is often quick.
     """
 
     def __init__(
@@ -51,6 +52,7 @@ class StatusLine:
         tty_every_s: float = TTY_EVERY_S,
         plain_every_s: float = PLAIN_EVERY_S,
         clock: Callable[[], float] = time.monotonic,
+        after_s: float = 0.0,
     ) -> None:
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
@@ -60,18 +62,20 @@ class StatusLine:
         self.tty = tty
         self.every_s = tty_every_s if tty else plain_every_s
         self.clock = clock
+        # Nothing before `after_s`: work that ends sooner (a small file) shows no line at all.
+        self._quiet_until = clock() + after_s
         self._last_shown: float | None = None
         self._live = False  # a live line is on screen, without its newline yet
         self.shown = 0
 
     def due(self) -> bool:
-        if not self.enabled:
+        if not self.enabled or self.clock() < self._quiet_until:
             return False
         return self._last_shown is None or self.clock() - self._last_shown >= self.every_s
 
     def update(self, text: str, *, force: bool = False) -> bool:
         """Show `text` now if due (or forced); True when shown."""
-        if not self.enabled or not (force or self.due()):
+        if not self.enabled or not (force or self.due()) or self.clock() < self._quiet_until:
             return False
         self._last_shown = self.clock()
         self.shown += 1

@@ -372,6 +372,8 @@ class KeyInfo:
     encoding: str
     count: int = 0
     size_B: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
 
 
 @dataclass
@@ -397,8 +399,12 @@ class McapInfo:
         return sum(k.count for k in self.keys.values())
 
     def rate_hz(self, key: str) -> float | None:
-        n, d = self.keys[key].count, self.duration_s
-        return (n - 1) / d if n > 1 and d > 0 else None
+        """Messages per second over the key's own span (first to last message), as `ros2 bag
+        info` would need: a 1 Hz key in a 3 s file is 1 Hz, not 3 messages / 3 s."""
+        k = self.keys[key]
+        if k.count < 2 or k.first_ns is None or k.last_ns is None or k.last_ns <= k.first_ns:
+            return None
+        return (k.count - 1) / ((k.last_ns - k.first_ns) / 1e9)
 
 
 def inspect_mcap(path: str | Path, progress: Callable[[int, int | None], None] | None = None) -> McapInfo:
@@ -433,6 +439,8 @@ def inspect_mcap(path: str | Path, progress: Callable[[int, int | None], None] |
                 k.count += 1
                 k.size_B += len(message.data)
                 t = int(message.log_time)
+                k.first_ns = t if k.first_ns is None else min(k.first_ns, t)
+                k.last_ns = t if k.last_ns is None else max(k.last_ns, t)
                 info.start_ns = t if info.start_ns is None else min(info.start_ns, t)
                 info.end_ns = t if info.end_ns is None else max(info.end_ns, t)
                 n += 1

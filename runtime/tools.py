@@ -519,7 +519,7 @@ def info_dict(info: Any) -> dict[str, Any]:
 
 def format_info(info: Any) -> str:
     lines = [
-        f"Files:     {info.path}",
+        f"File:      {info.path}",
         f"Size:      {_human_size(info.file_size_B)}",
         f"Duration:  {info.duration_s:.3f} s",
         f"Start:     {_iso(info.start_ns)}",
@@ -550,7 +550,7 @@ def _info(args: argparse.Namespace) -> int:
     from tileloc.runtime.recording import check_mcap, inspect_mcap
 
     check_mcap(args.file)
-    bar = Progress("reading", None, StatusLine(enabled=args.quiet <= 0))
+    bar = Progress("reading", None, StatusLine(enabled=args.quiet <= 0, after_s=1.0))
 
     def progress(done: int, total: int | None) -> None:
         bar.total, bar.done = total, done

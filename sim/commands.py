@@ -199,7 +199,7 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     from tileloc.sim import eval as ev
 
-    bar = Progress("eval: read", None, StatusLine(enabled=args.quiet <= 0))
+    bar = Progress("eval: read", None, StatusLine(enabled=args.quiet <= 0, after_s=1.0))
 
     def progress(n: int) -> None:
         bar.done = n

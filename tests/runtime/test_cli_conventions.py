@@ -150,7 +150,8 @@ def test_info_lists_every_key_with_count_rate_schema_size_and_the_metadata(recor
     assert 2.5 < info["duration_s"] <= 3.0 and info["end_ns"] - info["start_ns"] == round(info["duration_s"] * 1e9)
     est = keys["state/estimate"]
     assert est["schema"] == "tileloc.Estimate" and est["size_B"] > 100 * est["count"]
-    assert 25 < est["rate_hz"] < 35  # one estimate a frame, 30 fps
+    assert est["rate_hz"] == pytest.approx(30.0, rel=0.02)  # one estimate a frame, 30 fps
+    assert keys["health/sim"]["rate_hz"] == pytest.approx(1.0, rel=0.02)  # over its own span
     assert keys["camera/image"]["schema"] == "foxglove.CompressedImage"
     assert info["metadata"]["tileloc"]["mode"] == "fast"
     text = _tileloc("info", str(recording))
