@@ -8,6 +8,7 @@ import sys
 from typing import Any
 
 from tileloc.runtime.cli import Command
+from tileloc.runtime.progress import StatusLine
 from tileloc.sim.faults.suite import run_suite
 from tileloc.sim.faults.table import scenario_names
 
@@ -55,7 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     logging.getLogger("tileloc").setLevel(logging.ERROR)  # the faults make the nodes warn, by design
     logging.getLogger("can").setLevel(logging.ERROR)
     try:
-        report = run_suite(args.only, args.quick)
+        report = run_suite(args.only, args.quick, StatusLine(enabled=args.quiet <= 0))
     except ValueError as exc:
         print(f"tileloc faults: {exc}", file=sys.stderr)
         return 2

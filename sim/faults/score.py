@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from tileloc.runtime.messages import Health
+from tileloc.runtime.progress import Progress
 from tileloc.sim import eval as ev
 
 NS = 1_000_000_000
@@ -82,8 +83,16 @@ class ScenarioResult:
         )
 
 
+# The suite's status line while `run_suite` runs (runtime/progress.py); None: plain stderr lines.
+ACTIVE_PROGRESS: Progress | None = None
+
+
 def progress(text: str) -> None:
-    print(f"tileloc faults: {text}", file=sys.stderr, flush=True)
+    """What a scenario is doing now: on the suite's status line, or a line on stderr outside it."""
+    if ACTIVE_PROGRESS is not None:
+        ACTIVE_PROGRESS.show(text)
+    else:
+        print(f"tileloc faults: {text}", file=sys.stderr, flush=True)
 
 
 def rounded(v: float | None, nd: int = 3) -> float | None:

@@ -4,6 +4,7 @@ at the end without a recording; and the one progress helper (runtime/progress.py
 from __future__ import annotations
 
 import io
+import json
 import os
 import pty
 import select
@@ -212,3 +213,18 @@ def test_long_commands_share_the_progress_line(tmp_path: os.PathLike[str]) -> No
     assert "bench localizer 3/3 (100 %)" in bench.stderr and "median_us" in bench.stdout
     quiet = subprocess.run([*TILELOC, "calibrate", "-q", *paths], capture_output=True, text=True, timeout=120)
     assert quiet.returncode == 0 and "calibrate 3/3" not in quiet.stderr
+
+
+def test_the_fault_suite_counts_its_scenarios_on_the_same_line() -> None:
+    done = subprocess.run(
+        [*TILELOC, "faults", "--quick", "--only", "clock_step_back", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stderr.splitlines()
+    assert "faults 0/1 (0 %), 0 s: clock_step_back ..." in lines  # said when it starts
+    assert "tileloc faults: clock_step_back: survived" in lines  # the outcome stays
+    assert any(ln.startswith("faults 1/1 (100 %)") for ln in lines) and "\r" not in done.stderr
+    assert json.loads(done.stdout)["all_survived"] is True
