@@ -59,8 +59,14 @@ class SimWatch:
         self.error_mm: float | None = None
         self.latency_ms: float | None = None
         self.rejected = 0  # payloads that did not decode (counted, never fatal)
+        # Real time: Zenoh delivers on its own threads, possibly several at once.
+        self._lock = threading.Lock()
 
     def add(self, path: str, msg: Any, log_time_ns: int) -> None:
+        with self._lock:
+            self._add(path, msg, log_time_ns)
+
+    def _add(self, path: str, msg: Any, log_time_ns: int) -> None:
         self.log.add(path, msg, log_time_ns)
         if path == "sim/truth":
             self._truth.append(msg)
