@@ -11,13 +11,16 @@ import argparse
 import json
 import sys
 from pathlib import Path
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from tileloc.runtime.cli import Command
 from tileloc.runtime.progress import Progress, StatusLine
-from tileloc.vision import estimate_px_per_tile
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# OpenCV, NumPy and the vision (numba) load when the command runs, not when `tileloc` builds its
+# parser: every `tileloc ...` and every Tab of the shell completion would pay for them.
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +32,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load(path: str) -> np.ndarray:
+    import cv2
+    import numpy as np
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{path}: no such file")
@@ -43,6 +49,10 @@ def _load(path: str) -> np.ndarray:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tileloc.vision import estimate_px_per_tile
+
     estimates: dict[str, float | None] = {}
     # A status line for many images (one image is quick; its line would only flicker).
     bar = Progress("calibrate", len(args.images), StatusLine(enabled=args.quiet <= 0 and len(args.images) > 1))

@@ -9,7 +9,6 @@ from typing import Any
 
 from tileloc.runtime.cli import Command
 from tileloc.runtime.progress import StatusLine
-from tileloc.sim.faults.suite import run_suite
 from tileloc.sim.faults.table import scenario_names
 
 COLUMNS = (
@@ -55,6 +54,8 @@ def _run(args: argparse.Namespace) -> int:
 
     logging.getLogger("tileloc").setLevel(logging.ERROR)  # the faults make the nodes warn, by design
     logging.getLogger("can").setLevel(logging.ERROR)
+    from tileloc.sim.faults.suite import run_suite  # the nodes, the rig: only when the suite runs
+
     try:
         report = run_suite(args.only, args.quick, StatusLine(enabled=args.quiet <= 0))
     except ValueError as exc:
