@@ -12,10 +12,12 @@ clean when the status line is on.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import TracebackType
 from typing import TextIO
 
@@ -118,6 +120,44 @@ class StatusLine:
         self.close()
 
 
+@contextlib.contextmanager
+def logs_above(line: StatusLine) -> Iterator[None]:
+    """This process's log records, while the block runs, as notes of `line`: a log line then
+    clears the live line before it is written instead of being glued to its end. Root handlers
+    writing to the line's stream are swapped for the time; others are left alone."""
+    root = logging.getLogger()
+    swapped = [
+        h for h in root.handlers if isinstance(h, logging.StreamHandler) and getattr(h, "stream", None) is line.stream
+    ]
+    if not swapped:
+        yield
+        return
+    note = _NoteHandler(line)
+    note.setFormatter(swapped[0].formatter)
+    note.setLevel(swapped[0].level)
+    for h in swapped:
+        root.removeHandler(h)
+    root.addHandler(note)
+    try:
+        yield
+    finally:
+        root.removeHandler(note)
+        for h in swapped:
+            root.addHandler(h)
+
+
+class _NoteHandler(logging.Handler):
+    def __init__(self, line: StatusLine) -> None:
+        super().__init__()
+        self.line = line
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.line.note(self.format(record))
+        except Exception:  # logging must never take the command down
+            self.handleError(record)
+
+
 class Progress:
     """Counted work on a StatusLine: `label 3/23 (13 %), 42 s, ~4 min 30 s left: detail`.
 
@@ -165,4 +205,4 @@ class Progress:
         self.close()
 
 
-__all__ = ["PLAIN_EVERY_S", "TTY_EVERY_S", "Progress", "StatusLine", "format_duration"]
+__all__ = ["PLAIN_EVERY_S", "TTY_EVERY_S", "Progress", "StatusLine", "format_duration", "logs_above"]

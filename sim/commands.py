@@ -10,7 +10,7 @@ import time
 from typing import Any
 
 from tileloc.runtime.cli import Command, UserError
-from tileloc.runtime.progress import Progress, StatusLine
+from tileloc.runtime.progress import Progress, StatusLine, logs_above
 
 # OpenCV's own thread pool (its pthreads backend, the one opencv-python ships) reads this once, when
 # cv2 loads: how many times a worker thread polls for the next parallel loop before it sleeps.
@@ -143,32 +143,33 @@ def _run_sim(args: argparse.Namespace) -> int:
             line.update(f"starting {len(wanted)} node processes: {len(alive & set(wanted))} up, waiting for {waiting}")
 
     try:
-        if args.fast:
-            result = run_fast(config, args.record, progress=progress, tap=watch.tap, names=names, **rec_kwargs)
-            final_line()
-            figures: dict[str, Any] = ev.metrics(watch.log)
-            figures["real_time_factor"] = round(result.real_time_factor, 2)
-            figures["nodes"] = ",".join(result.nodes)
-        else:
-            # Real time is interactive: without --duration it runs until Ctrl-C. The figures come
-            # from this process's own subscriptions (the sim has the truth): no recording needed.
-            rc = run_realtime(
-                config,
-                args.record,
-                progress=progress,
-                verbose=args.verbose,
-                names=names,
-                duration_s=args.duration,
-                router=not args.no_router,
-                watch=watch,
-                starting=starting,
-                **rec_kwargs,
-            )
-            final_line()
-            if rc:
-                return rc
-            figures = ev.metrics(watch.log)
-            figures["nodes"] = ",".join(names)
+        with logs_above(line):  # our log lines above the live one, not glued to it
+            if args.fast:
+                result = run_fast(config, args.record, progress=progress, tap=watch.tap, names=names, **rec_kwargs)
+                final_line()
+                figures: dict[str, Any] = ev.metrics(watch.log)
+                figures["real_time_factor"] = round(result.real_time_factor, 2)
+                figures["nodes"] = ",".join(result.nodes)
+            else:
+                # Real time is interactive: without --duration it runs until Ctrl-C. The figures come
+                # from this process's own subscriptions (the sim has the truth): no recording needed.
+                rc = run_realtime(
+                    config,
+                    args.record,
+                    progress=progress,
+                    verbose=args.verbose,
+                    names=names,
+                    duration_s=args.duration,
+                    router=not args.no_router,
+                    watch=watch,
+                    starting=starting,
+                    **rec_kwargs,
+                )
+                final_line()
+                if rc:
+                    return rc
+                figures = ev.metrics(watch.log)
+                figures["nodes"] = ",".join(names)
     finally:
         line.close()
     figures["scenario"] = config.sim.scenario

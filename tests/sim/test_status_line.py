@@ -62,6 +62,28 @@ def test_a_note_clears_the_live_line_and_the_next_update_shows_at_once() -> None
     assert out.getvalue() == "\rlive\x1b[K\r\x1b[Kcompiling\n\rlive again\x1b[K"
 
 
+def test_log_records_go_above_the_live_line_while_it_is_on() -> None:
+    import logging
+
+    from tileloc.runtime.progress import logs_above
+
+    line, out, _ = _line(tty=True)
+    handler = logging.StreamHandler(out)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    log = logging.getLogger("tileloc.test")
+    try:
+        with logs_above(line):
+            line.update("live")
+            log.warning("a node is slow")
+        log.warning("afterwards")
+    finally:
+        root.removeHandler(handler)
+    assert out.getvalue() == "\rlive\x1b[K\r\x1b[KWARNING a node is slow\nWARNING afterwards\n"
+    assert handler in [*root.handlers, handler] and not any(type(h).__name__ == "_NoteHandler" for h in root.handlers)
+
+
 def test_quiet_shows_no_progress_but_still_the_notes() -> None:
     out = io.StringIO()
     line = StatusLine(out, enabled=False, tty=True)
