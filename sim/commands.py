@@ -128,8 +128,11 @@ def _run_sim(args: argparse.Namespace) -> int:
     last = [0.0, 0.0, 0.0]  # the latest (sim_s, duration_s, wall_s): the closing status line's
 
     def progress(sim_s: float, duration_s: float, wall_s: float) -> None:
+        first = last[1] == 0.0  # the run has begun: said at once, not at the next 10 s of a log
         last[:] = sim_s, duration_s, wall_s
-        if line.due():
+        if first:
+            line.update(watch.text(sim_s, duration_s, wall_s, latency=not args.fast), force=True)
+        elif line.due():
             line.update(watch.text(sim_s, duration_s, wall_s, latency=not args.fast))
 
     def final_line() -> None:
