@@ -18,12 +18,16 @@ import argparse
 import json
 import sys
 from pathlib import Path
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from tileloc.runtime.cli import Command
-from tileloc.vision import estimate_px_per_tile
+from tileloc.runtime.progress import Progress, StatusLine
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# OpenCV, NumPy and the vision (numba) load when the command runs, not when `tileloc` builds its
+# parser: every `tileloc ...` and every Tab of the shell completion would pay for them.
 
 
 def _add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +45,9 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load(path: str) -> np.ndarray:
+    import cv2
+    import numpy as np
+
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{path}: no such file")
@@ -55,6 +62,8 @@ def _load(path: str) -> np.ndarray:
 
 
 def _run_latency(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from tileloc.latency import estimate_latency
     from tileloc.runtime.keys import message_type
     from tileloc.runtime.messages import decode
@@ -114,14 +123,23 @@ def _run(args: argparse.Namespace) -> int:
     if not args.images:
         print("tileloc calibrate: give images of the floor, or --latency RUN.mcap", file=sys.stderr)
         return 2
+    import numpy as np
+
+    from tileloc.vision import estimate_px_per_tile
+
     estimates: dict[str, float | None] = {}
-    for path in args.images:
-        try:
-            img = _load(path)
-        except (FileNotFoundError, ValueError) as exc:
-            print(f"tileloc calibrate: {exc}", file=sys.stderr)
-            return 2
-        estimates[path] = estimate_px_per_tile(img, min_period_px=args.min_period_px)
+    # A status line for many images (one image is quick; its line would only flicker).
+    bar = Progress("calibrate", len(args.images), StatusLine(enabled=args.quiet <= 0 and len(args.images) > 1))
+    with bar:
+        for path in args.images:
+            try:
+                img = _load(path)
+            except (FileNotFoundError, ValueError) as exc:
+                bar.close()
+                print(f"tileloc calibrate: {exc}", file=sys.stderr)
+                return 2
+            estimates[path] = estimate_px_per_tile(img, min_period_px=args.min_period_px)
+            bar.advance(detail=path)
     found = [v for v in estimates.values() if v is not None]
     median = float(np.median(found)) if found else None
     spread = float(np.max(found) - np.min(found)) if len(found) > 1 else 0.0

@@ -23,7 +23,7 @@ from typing import Any
 
 import msgspec
 
-from tileloc.runtime.bench import Bench
+from tileloc.runtime.bench import Bench, progress_of
 
 
 def record_defaults() -> dict[str, Any]:
@@ -82,15 +82,20 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     record = getattr(args, "record", True)
     if record:
         runs["recorded"] = []
+    progress = progress_of(args)
+    progress.total = (3 if record else 2) * repeat
     # A short run first: the vision's compiled kernels load on the first frame, which would
     # otherwise fall on the first measured run (and on the record ratio's first pair).
     _one(msgspec.structs.replace(config, sim=msgspec.structs.replace(config.sim, duration_s=1.0)), full_names)
     with tempfile.TemporaryDirectory(prefix="tileloc-bench-sim-") as tmp:
         for k in range(repeat):
             runs["full"].append(_one(config, full_names))
+            progress.advance(detail=f"run {k + 1} of {repeat}: every node")
             if record:
                 runs["recorded"].append(_one(config, full_names, record=Path(tmp) / f"run{k}.mcap"))
+                progress.advance(detail=f"run {k + 1} of {repeat}: every node, recorded")
             runs["sim_only"].append(_one(config, sim_only))
+            progress.advance(detail=f"run {k + 1} of {repeat}: the simulator alone")
     figures: dict[str, Any] = {
         "scenario": args.scenario,
         "duration_s": duration_s,

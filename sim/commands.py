@@ -6,9 +6,11 @@ import argparse
 import json
 import os
 import sys
+import time
 from typing import Any
 
-from tileloc.runtime.cli import Command
+from tileloc.runtime.cli import Command, UserError
+from tileloc.runtime.progress import Progress, StatusLine, logs_above
 
 # OpenCV's own thread pool (its pthreads backend, the one opencv-python ships) reads this once, when
 # cv2 loads: how many times a worker thread polls for the next parallel loop before it sleeps.
@@ -77,23 +79,46 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
         help="real time: connect to a running router (`tileloc router`, at zenoh.connect) instead of hosting one",
     )
     p.add_argument("--json", action="store_true", help="print the run's metrics as one JSON object")
-    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def warm_vision_kernels(line: StatusLine) -> None:
+    """Compile the vision's kernels here, first, when numba's cache has none: said, not silent.
+
+    In real time the localizer's process would otherwise spend that time at its start, the status
+    line showing nothing but "starting"; compiled here, it loads them from the cache.
+    """
+    from tileloc import vision_kernels
+
+    if not vision_kernels.cache_is_cold():
+        return
+    line.note(
+        f"tileloc sim: compiling vision kernels, once, ~{vision_kernels.COMPILE_ESTIMATE_S} s "
+        "(cached for every later run)"
+    )
+    t0 = time.monotonic()
+    vision_kernels.warm_up()
+    line.note(f"tileloc sim: vision kernels compiled in {time.monotonic() - t0:.0f} s")
 
 
 def fast_figures(
-    config: Any, record: str | None = None, *, names: list[Any] | None = None, **run_kwargs: Any
+    config: Any,
+    record: str | None = None,
+    *,
+    names: list[Any] | None = None,
+    watch: Any = None,
+    **run_kwargs: Any,
 ) -> tuple[dict[str, Any], Any, Any]:
     """One `tileloc sim --fast` run: (its figures as `--json` prints them, the FastResult, its
     scored frames `eval.frames`). `tileloc sweep` runs exactly this, so a sweep's row and the
     rerun command it gives agree figure for figure.
     """
     from tileloc.sim import eval as ev
-    from tileloc.sim.run import run_fast
+    from tileloc.sim.run import SimWatch, run_fast
 
-    log = ev.Log()
-    result = run_fast(config, record, tap=log.tap, names=names, **run_kwargs)
-    scored = ev.frames(log)
-    figures: dict[str, Any] = ev.metrics(log, scored=scored)
+    watch = watch if watch is not None else SimWatch()
+    result = run_fast(config, record, tap=watch.tap, names=names, **run_kwargs)
+    scored = ev.frames(watch.log)
+    figures: dict[str, Any] = ev.metrics(watch.log, scored=scored)
     figures["real_time_factor"] = round(result.real_time_factor, 2)
     figures["nodes"] = ",".join(result.nodes)
     loc = result.health.get("localizer")
@@ -110,7 +135,7 @@ def _run_sim(args: argparse.Namespace) -> int:
     if args.fast:
         spin_opencv_workers()
     from tileloc.sim import eval as ev
-    from tileloc.sim.run import node_set, print_progress, run_realtime
+    from tileloc.sim.run import SimWatch, node_set, run_realtime
     from tileloc.sim.scenario import sim_config
 
     overrides = list(args.overrides or [])
@@ -120,40 +145,71 @@ def _run_sim(args: argparse.Namespace) -> int:
         args.scenario or "default", args.config, overrides, duration_s=args.duration, seed=args.seed
     )
     names, notes = node_set(config)
+    line = StatusLine(enabled=args.quiet <= 0)
     for note in notes:
-        print(f"tileloc sim: {note}", file=sys.stderr)
+        line.note(f"tileloc sim: {note}")
     from tileloc.sim.model_check import outside_model
 
     outside = outside_model(config)
     for note in outside:
-        print(f"tileloc sim: the world is outside the model: {note}", file=sys.stderr)
-    progress = None if args.quiet else print_progress
+        line.note(f"tileloc sim: the world is outside the model: {note}")
+    if "localizer" in names:
+        warm_vision_kernels(line)
+    watch = SimWatch()
     rec_kwargs: dict[str, Any] = {
         "image_every": args.record_images_every,
         "image_format": args.record_image_format,
     }
-    if args.fast:
-        figures, _result, _frames = fast_figures(
-            config, args.record, progress=progress, names=names, **rec_kwargs
-        )
-    else:
-        # Real time is interactive: without --duration it runs until Ctrl-C.
-        rc = run_realtime(
-            config,
-            args.record,
-            progress=progress,
-            verbose=args.verbose,
-            names=names,
-            duration_s=args.duration,
-            router=not args.no_router,
-            **rec_kwargs,
-        )
-        if rc:
-            return rc
-        if not args.record:
-            return 0
-        figures = ev.metrics(ev.load_log(args.record))
-        figures["nodes"] = ",".join(names)
+
+    last = [0.0, 0.0, 0.0]  # the latest (sim_s, duration_s, wall_s): the closing status line's
+
+    def progress(sim_s: float, duration_s: float, wall_s: float) -> None:
+        first = last[1] == 0.0  # the run has begun: said at once, not at the next 10 s of a log
+        last[:] = sim_s, duration_s, wall_s
+        if first:
+            line.update(watch.text(sim_s, duration_s, wall_s, latency=not args.fast), force=True)
+        elif line.due():
+            line.update(watch.text(sim_s, duration_s, wall_s, latency=not args.fast))
+
+    def final_line() -> None:
+        """The last state stays on screen (and ends a plain log), whatever the 10 s cadence showed."""
+        if watch.last is not None:
+            line.close(watch.text(*last, latency=not args.fast))
+
+    def starting(wanted: list[str], alive: set[str]) -> None:
+        if line.due():
+            waiting = ", ".join(n for n in wanted if n not in alive)
+            line.update(f"starting {len(wanted)} node processes: {len(alive & set(wanted))} up, waiting for {waiting}")
+
+    try:
+        with logs_above(line):  # our log lines above the live one, not glued to it
+            if args.fast:
+                figures, _result, _frames = fast_figures(
+                    config, args.record, progress=progress, names=names, watch=watch, **rec_kwargs
+                )
+                final_line()
+            else:
+                # Real time is interactive: without --duration it runs until Ctrl-C. The figures come
+                # from this process's own subscriptions (the sim has the truth): no recording needed.
+                rc = run_realtime(
+                    config,
+                    args.record,
+                    progress=progress,
+                    verbose=args.verbose,
+                    names=names,
+                    duration_s=args.duration,
+                    router=not args.no_router,
+                    watch=watch,
+                    starting=starting,
+                    **rec_kwargs,
+                )
+                final_line()
+                if rc:
+                    return rc
+                figures = ev.metrics(watch.log)
+                figures["nodes"] = ",".join(names)
+    finally:
+        line.close()
     figures["scenario"] = config.sim.scenario
     figures["seed"] = config.sim.seed
     figures["world_outside_model"] = outside
@@ -168,7 +224,8 @@ SIM = Command(
     description=(
         "Run the simulated Saturn with the real nodes (sim, can, localizer, controller). Real time: every "
         "node its own process over Zenoh. --fast: the same handlers in one process on a simulated clock, "
-        "deterministic for a seed. Prints the accuracy figures at the end (real time: with --record)."
+        "deterministic for a seed. A status line shows the estimate against the truth while it runs; the "
+        "accuracy figures are printed at the end."
     ),
 )
 
@@ -182,11 +239,21 @@ def _eval_args(p: argparse.ArgumentParser) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     from tileloc.sim import eval as ev
 
+    bar = Progress("eval: read", None, StatusLine(enabled=args.quiet <= 0, after_s=1.0))
+
+    def progress(n: int) -> None:
+        bar.done = n
+        bar.show(f"messages of {args.file}")
+
     try:
-        log = ev.load_log(args.file)
+        log = ev.load_log(args.file, progress)
+    except UserError:
+        raise  # said by the CLI in its own words, exit 2
     except (OSError, ValueError) as exc:
         print(f"tileloc eval: cannot read {args.file}: {exc}", file=sys.stderr)
         return 2
+    finally:
+        bar.close()
     if not log.truth:
         print(f"tileloc eval: {args.file} has no sim/truth: nothing to compare against", file=sys.stderr)
         return 2

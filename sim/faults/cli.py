@@ -8,7 +8,7 @@ import sys
 from typing import Any
 
 from tileloc.runtime.cli import Command
-from tileloc.sim.faults.suite import run_suite
+from tileloc.runtime.progress import StatusLine
 from tileloc.sim.faults.table import scenario_names
 
 COLUMNS = (
@@ -54,8 +54,10 @@ def _run(args: argparse.Namespace) -> int:
 
     logging.getLogger("tileloc").setLevel(logging.ERROR)  # the faults make the nodes warn, by design
     logging.getLogger("can").setLevel(logging.ERROR)
+    from tileloc.sim.faults.suite import run_suite  # the nodes, the rig: only when the suite runs
+
     try:
-        report = run_suite(args.only, args.quick)
+        report = run_suite(args.only, args.quick, StatusLine(enabled=args.quiet <= 0))
     except ValueError as exc:
         print(f"tileloc faults: {exc}", file=sys.stderr)
         return 2
