@@ -145,8 +145,13 @@ def test_info_lists_every_key_with_count_rate_schema_size_and_the_metadata(recor
     for rec in read_mcap(recording):
         counts[rec.key] = counts.get(rec.key, 0) + 1
     keys = {k["key"]: k for k in info["keys"]}
-    assert {k: v["count"] for k, v in keys.items()} == counts
-    assert info["messages"] == sum(counts.values())
+    # The file also holds the Foxglove channels derived from the wire traffic ("/tf", "/estimate/pose"...),
+    # which read_mcap leaves out: info lists them too.
+    wire = {k: v["count"] for k, v in keys.items() if not k.startswith("/")}
+    derived = {k: v["count"] for k, v in keys.items() if k.startswith("/")}
+    assert wire == counts
+    assert {"/tf", "/estimate/pose", "/estimate/set"} <= set(derived)
+    assert info["messages"] == sum(counts.values()) + sum(derived.values())
     assert 2.5 < info["duration_s"] <= 3.0 and info["end_ns"] - info["start_ns"] == round(info["duration_s"] * 1e9)
     est = keys["state/estimate"]
     assert est["schema"] == "tileloc.Estimate" and est["size_B"] > 100 * est["count"]

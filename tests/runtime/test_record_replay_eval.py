@@ -97,5 +97,9 @@ def test_record_replay_eval_reproduces_the_runs_metrics(tmp_path: Path) -> None:
     # pytest.approx rejects None inside a mapping (pytest >= 9.x raises TypeError on it).
     undefined = {k for k in accuracy if a[k] is None}
     assert {k: b[k] for k in undefined} == {k: None for k in undefined}
-    numeric = accuracy - undefined
+    # Nested figures (width by distance bin) compared bin by bin: approx takes no nested mappings.
+    nested = {k for k in accuracy - undefined if isinstance(a[k], dict)}
+    for k in nested:
+        assert b[k] == pytest.approx(a[k], rel=1e-9), k
+    numeric = accuracy - undefined - nested
     assert {k: b[k] for k in numeric} == pytest.approx({k: a[k] for k in numeric}, rel=1e-9, nan_ok=True)
