@@ -618,6 +618,23 @@ class TileObserver:
         floor is shifted, more when neighbouring lines stray in opposite senses), the heading by
         up to G3·ε. `ratio`: the measured scale over px_per_tile (the pixel floor's tiles).
 
+        Why G1 is ~1.5 and not 1, and why no smaller figure is a worst case of this estimator:
+        y1 = Σ c_i φ_i at the final weights, so G1 = Σ|c_i| is attained (every φ_i off by
+        ε·sign c_i), not merely an upper bound. Writing y1 as the phase at the blocks' centroid
+        plus the lever arm times the slope only bounds it by Σ|c_centroid| + |Δq|·Σ|c_slope|,
+        never less than Σ|c_i| (triangle inequality); the centroid sits within a few hundredths
+        of a tile of the principal point, and the scale and heading terms alone give G ≈ 1.00–1.03.
+        The excess is the perspective terms g: the value at q = 0 of a fit with a q² term weighs
+        the view's edge blocks negatively (in one dimension on [−1, 1] the kernel is
+        9/8 − 15/8·q², Σ|c| = 1.32). Any linear estimator unbiased under the same model (tilt
+        included) has Σ|c| ≥ min ‖c‖₁ subject to Dᵀc = e, a linear program whose optimum on a
+        640×480 view uses five to seven blocks, has about twice the standard error and is still 1.05–1.35.
+        G falls to 1 only with the tilt known (calibrated, its tolerance bounding the bias) or
+        under a narrower error model: lines straight across the view share one offset per fold
+        band, G = Σ_bands |Σ_band c_i|, which a floor laid tile by tile does not guarantee.
+        (G is the linearised fit's, at its final weights; the Cauchy reweighting, which it leaves
+        out, damps blocks moved by more than the robust scale, as offsets near ε are.)
+
         The standard errors come from the fit's own residuals (robust scale), so they grow with
         noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
         frames of the robustness set (robustness.sample_case, seeds 10 and 11): no violations at

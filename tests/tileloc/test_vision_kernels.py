@@ -228,13 +228,22 @@ def test_robust_fit_reports_scales_worst_case_gains_and_the_offset_line() -> Non
     eps = 1e-7  # far below the robust scale's floor: the weights stay as they are
     for slot, row in ((13, 1), (14, 2)):
         best = 0.0
+        signs = np.zeros((2, 16))
         for fam in (0, 1):
             for i in range(16):
                 g1, g2 = f1.copy(), f2.copy()
                 (g1 if fam == 0 else g2)[0, i] += eps
-                best += abs(K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps
+                move = (K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps
+                best += abs(move)
+                signs[fam, i] = np.sign(move)
         assert fit[slot] >= 1.0  # a whole floor shifted by ε moves the intercept by ε
         assert fit[slot] == pytest.approx(best, rel=0.02)
+        # ... and G is attained, not just an upper bound: every block off by ε in the sign of its
+        # weight at once moves Y1 by G·ε (vision.TileObserver._bound: no smaller figure is a worst case).
+        g1, g2 = f1.copy(), f2.copy()
+        g1[0] += eps * signs[0]
+        g2[0] += eps * signs[1]
+        assert abs(K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps == pytest.approx(fit[slot], rel=0.02)
     # A whole fold band (four blocks: one grout line) laid 0.03 tile off: the line residual shows
     # (three reweighting steps leave part of it in the fit), the within-band noise does not.
     clean_res = fit[16]
