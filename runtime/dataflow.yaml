@@ -54,6 +54,14 @@ nodes:
       sim/truth: sim.truth_hz
       sensors/compass: compass.rate_hz
       sensors/odometry: odometry.rate_hz
+  ros2:
+    what: >-
+      the estimate, odometry, tf (and frames) as ROS 2 messages, CDR on zenoh-bridge-ros2dds's keys
+      (runtime/ros2_node.py); with ros2.cmd_vel=true it drives from ROS 2's Twist instead of the controller
+    inputs: [state/estimate, sensors/odometry, camera/image]
+    outputs:
+      cmd/wheels: ros2.rate_hz
+    tick: ros2.rate_hz
   drive:
     what: the open-loop scripted Lissajous (sim/nodes.py), when no controller drives
     inputs: []
@@ -67,6 +75,9 @@ tools:
     inputs: ["**"]
   record:
     what: MCAP recording (`tileloc record`)
+    inputs: ["**"]
+  foxglove:
+    what: Foxglove WebSocket server on ws://127.0.0.1:8765 (`tileloc foxglove`)
     inputs: ["**"]
   echo:
     what: decoded messages of one key (`tileloc echo`, `hz`, `list`)
@@ -95,4 +106,4 @@ deployments:
   laptop:
     host: laptop
     what: what an operator runs to watch
-    tools: [view, record, echo]
+    tools: [view, record, echo, foxglove]
