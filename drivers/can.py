@@ -7,13 +7,9 @@ Why it is built this way:
 - Everything happens in `tick()` with non-blocking `recv`, never in a thread or a blocking call,
   so the same node runs deterministically in the lockstep executor (python-can's in-process
   `virtual` bus, the emulator polled beside it) and in real time on socketcan.
-- Motor commands are CANopen SDO writes of object 0x2000 (sub = channel, −1000..1000): they work
-  on an unconfigured Roboteq and each one is acknowledged. Speeds (0x2103, motor RPM) come from
-  TPDO1 where the controllers are set up to send it (`roboteq.feedback`, `tpdo_map` in the
-  profile: one frame per controller and cycle), and from SDO reads otherwise (8 frames a cycle
-  for the four wheels; the default "auto" queries a controller until its TPDO1 is heard, and
-  again whenever its TPDOs stop). canopen's `SdoClient` blocks per transfer, so requests are
-  framed here (profile helpers) and answers matched by index/subindex, several in flight.
+- Three parts: the Roboteq client (`tileloc.drivers.roboteq`: SDO commands, TPDO/SDO speeds),
+  the SBG decoder (`tileloc.drivers.sbg`: DBC frames → Compass), and this node on top, which
+  owns the bus (open, reopen with backoff, health), the command cycle and the deadman.
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
   deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
@@ -41,24 +37,14 @@ Ids, scalings and wiring: `drivers/saturn_can.yaml` + `saturn_sbg.dbc` + `robote
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
 
 import can
 
-from tileloc.drivers.can_profile import (
-    SDO_RX_BASE,
-    SDO_TX_BASE,
-    SIDES,
-    CanProfile,
-    load_profile,
-    node_ids,
-    parse_sdo_answer,
-    sdo_download,
-    sdo_upload,
-)
+from tileloc.drivers.can_profile import SIDES, CanProfile, load_profile, node_ids
+from tileloc.drivers.roboteq import RoboteqClient
+from tileloc.drivers.sbg import SbgDecoder
 from tileloc.runtime.config import Config
-from tileloc.runtime.messages import Compass, Estop, Odometry, WheelCommand
+from tileloc.runtime.messages import Estop, Odometry, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
 
 NS = 1_000_000_000
@@ -78,29 +64,6 @@ CAN_ERR_BUSOFF = 0x40  # Linux can/error.h error class bits (in an error frame's
 FORBIDDEN_INTERFACES = {"udp_multicast"}  # its traffic leaves the host: never on a robot
 RX_STAMP_MAX_AGE_S = 1.0  # a receive time older than this at the drain is not believed
 RX_STAMP_AHEAD_S = 0.002  # nor one ahead of the node's clock by more than this
-
-
-def wrap_angle(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
-
-@dataclass
-class _Controller:
-    """The driver's view of one Roboteq: what is in flight, what it last said."""
-
-    name: str
-    node_id: int
-    pending: dict[tuple[int, int], int] = field(default_factory=dict)  # (index, sub) → sent at, ns
-    last_answer_ns: int | None = None
-    first_request_ns: int | None = None
-    speed_rpm: dict[str, tuple[int, int]] = field(default_factory=dict)  # side → (rpm, read at ns)
-    estop_acked: bool = False
-    release_pending: bool = False
-    tpdo_ns: int | None = None  # when its last good TPDO1 arrived (node time)
-
-    def silent(self, now_ns: int, silent_ns: int) -> bool:
-        since = self.last_answer_ns if self.last_answer_ns is not None else self.first_request_ns
-        return since is not None and now_ns - since > silent_ns
 
 
 class CanNode(Node):
@@ -126,38 +89,17 @@ class CanNode(Node):
         self._cmd_period_ns = int(NS / c.rate_hz)
         self._cmd_gap_ns = int(COMMAND_MIN_GAP_S * NS)
         self._fb_period_ns = int(NS / config.odometry.rate_hz)
-        self._sdo_timeout_ns = int(r.sdo_timeout_s * NS)
         self._silent_ns = int(r.silent_s * NS)
-        self._stale_ns = int(self.profile.sbg.stale_s * NS)
-        self._bound_rad = config.compass.bound_rad
-        self._controllers = {n: _Controller(n, i) for n, i in node_ids(config).items()}
-        self._by_answer_id = {SDO_TX_BASE + k.node_id: k for k in self._controllers.values()}
-        self._feedback = r.feedback
-        self._by_tpdo_id = (
-            {}
-            if r.feedback == "sdo"
-            else {r.tpdo_cob_base + k.node_id: k for k in self._controllers.values()}
+        self.roboteq = RoboteqClient(
+            self.profile,
+            node_ids(config),
+            ctx,
+            self._send,
+            wheel_radius_m=self._radius_m,
+            feedback_period_ns=self._fb_period_ns,
         )
-        layout = self.profile.tpdo_layout()
-        self._tpdo_len = self.profile.tpdo_size()
-        # side → (OD variable, first byte, end) of its speed in TPDO1
-        self._tpdo_speeds = {
-            side: next(
-                (var, off, off + len(var) // 8)
-                for i, sub, var, off in layout
-                if (i, sub) == (r.speed_index, r.channels[side])
-            )
-            for side in SIDES
-        }
-        # "auto": a controller whose TPDOs stopped this long ago is queried again.
-        self._tpdo_silent_ns = 3 * self._fb_period_ns
-        self._sbg = self.profile.sbg_frames(c.compass_base_id)
-        self._sbg_handlers = {
-            "SBG_ECAN_MSG_EKF_EULER": self._on_euler,
-            "SBG_ECAN_MSG_EKF_ORIENTATION_ACC": self._on_orientation_acc,
-            "SBG_ECAN_MSG_IMU_GYRO": self._on_gyro,
-            "SBG_ECAN_MSG_STATUS_03": self._on_status,
-        }
+        self._controllers = self.roboteq.controllers
+        self.sbg = SbgDecoder(self.profile, c.compass_base_id, config.compass.bound_rad, ctx)
         self.bus: can.BusABC | None = None
         self._reopen_at_ns = 0
         self._backoff_s = BACKOFF_MIN_S
@@ -176,13 +118,8 @@ class CanNode(Node):
         self._next_fb_ns = 0
         self._fb_outstanding = False
         self._last_odom_ns: int | None = None
-        # Compass state: (value, received at ns).
-        self._yaw_rate: tuple[float, int] | None = None
         self._drain_ns: int | None = None  # node time of the previous drain
         self._late_s = 0.0  # how much later than its period the current drain came
-        self._yaw_acc: tuple[float, int] | None = None
-        self._heading_valid: tuple[bool, int] | None = None
-        self._last_compass_ns: int | None = None
         self._started_ns = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -232,13 +169,13 @@ class CanNode(Node):
                 k.estop_acked = False
                 k.release_pending = False
             self._send_commands(now, force_zero=True)
-            self._send_estop(now)
+            self.roboteq.send_estop(now)
         elif not msg.stop and self._estop:
             self._estop = False
             self._cmd_ref_ns = None  # only a command newer than the release moves the robot
             for k in self._controllers.values():
                 k.release_pending = True
-            self._send_release(now)
+            self.roboteq.send_release(now)
 
     def _clamp_speed(self, v: float) -> float:
         if abs(v) > self._max_speed_m_s:
@@ -260,12 +197,13 @@ class CanNode(Node):
             self._command_cycle(now)
         # How much later than its period this drain comes: an SBG frame it finds without a usable
         # receive time was sent up to that much before the usual age `compass.latency_s` allows
-        # for; `_on_euler` then widens the heading's accuracy by the turn over it.
+        # for; the SBG decoder then widens the heading's accuracy by the turn over it.
         period_ns = 1e9 / self.tick_hz
         self._late_s = 0.0 if self._drain_ns is None else max(0.0, (now - self._drain_ns - period_ns) / 1e9)
         self._drain_ns = now
         self._drain(now)
-        self._expire(now)
+        self.roboteq.expire(now)
+        self._take_command_lost()
         if (
             self._next_cmd_ns - now > 2 * self._cmd_period_ns
             or self._next_fb_ns - now > 2 * self._fb_period_ns
@@ -281,15 +219,21 @@ class CanNode(Node):
         if now >= self._next_fb_ns:
             self._query_speeds(now)
             self._next_fb_ns = max(self._next_fb_ns + self._fb_period_ns, now + 1)
-        if self._estop:
-            for k in self._controllers.values():
-                if not k.estop_acked and (self.profile.roboteq.estop_index, 0) not in k.pending:
-                    self._send_sdo(k, self.profile.roboteq.estop_index, 0, b"\x01", now)
-        else:
-            for k in self._controllers.values():
-                if k.release_pending and (self.profile.roboteq.release_index, 0) not in k.pending:
-                    self._send_sdo(k, self.profile.roboteq.release_index, 0, b"\x01", now)
+        self.roboteq.keep_estop(self._estop, now)
         self._update_health(now)
+
+    def _take_command_lost(self) -> None:
+        if self.roboteq.command_lost:
+            self.roboteq.command_lost = False
+            self._cmd_changed = True
+
+    def _query_speeds(self, now: int) -> None:
+        if self._fb_outstanding and any(
+            not self.roboteq.on_tpdo_feed(k, now) for k in self._controllers.values()
+        ):
+            self.ctx.count("odometry_incomplete")  # last cycle's four readings never all arrived
+        if self.roboteq.query_speeds(now):
+            self._fb_outstanding = True
 
     def _command_cycle(self, now: int) -> None:
         """This cycle's commands, once: the repeat is due a period later."""
@@ -309,15 +253,7 @@ class CanNode(Node):
         self._last_cycle_ns = None
         self._last_odom_ns = None
         self._fb_outstanding = False
-        for k in self._controllers.values():
-            k.pending = dict.fromkeys(k.pending, now)
-            k.speed_rpm.clear()
-            if k.last_answer_ns is not None:
-                k.last_answer_ns = min(k.last_answer_ns, now)
-            if k.first_request_ns is not None:
-                k.first_request_ns = min(k.first_request_ns, now)
-            if k.tpdo_ns is not None:
-                k.tpdo_ns = min(k.tpdo_ns, now)
+        self.roboteq.clock_stepped_back(now)
 
     def _active(self, now: int) -> bool:
         """Whether the robot may move now: a fresh command and no estop (the deadman)."""
@@ -341,74 +277,10 @@ class CanNode(Node):
     def _send_commands(self, now: int, force_zero: bool = False) -> None:
         wanted = self._wanted_commands(now, force_zero)
         self._moving = any(wanted.values())
-        r = self.profile.roboteq
-        for k in self._controllers.values():
-            for side in SIDES:
-                sub = r.channels[side]
-                raw = self.profile.var(r.command_index, sub).encode_raw(wanted[side])
-                if not self._send_sdo(k, r.command_index, sub, raw, now):
-                    self._cmd_changed = True  # not on the bus: again at the next tick
+        self.roboteq.send_commands(wanted, now)
+        self._take_command_lost()
         self.ctx.set_detail("cmd_left", wanted["left"])
         self.ctx.set_detail("cmd_right", wanted["right"])
-
-    def _send_estop(self, now: int) -> None:
-        for k in self._controllers.values():
-            self._send_sdo(k, self.profile.roboteq.estop_index, 0, b"\x01", now)
-
-    def _send_release(self, now: int) -> None:
-        for k in self._controllers.values():
-            self._send_sdo(k, self.profile.roboteq.release_index, 0, b"\x01", now)
-
-    def _on_tpdo_feed(self, k: _Controller, now: int) -> bool:
-        """Whether `k`'s speeds come from its TPDOs now (else they are queried)."""
-        if self._feedback != "auto":
-            return self._feedback == "tpdo"
-        return k.tpdo_ns is not None and 0 <= now - k.tpdo_ns <= self._tpdo_silent_ns
-
-    def _query_speeds(self, now: int) -> None:
-        queried = [k for k in self._controllers.values() if not self._on_tpdo_feed(k, now)]
-        for k in self._controllers.values():
-            self.ctx.set_detail(f"feedback_{k.name}", "sdo" if k in queried else "tpdo")
-        if not queried:
-            return
-        if self._fb_outstanding:
-            self.ctx.count("odometry_incomplete")  # last cycle's four readings never all arrived
-        self._fb_outstanding = True
-        r = self.profile.roboteq
-        for k in queried:
-            for side in SIDES:
-                key = (r.speed_index, r.channels[side])
-                if key not in k.pending:
-                    self._send(
-                        can.Message(
-                            arbitration_id=SDO_RX_BASE + k.node_id,
-                            data=sdo_upload(*key),
-                            is_extended_id=False,
-                        )
-                    )
-                    k.pending[key] = now
-                    if k.first_request_ns is None:
-                        k.first_request_ns = now
-
-    def _send_sdo(self, k: _Controller, index: int, sub: int, raw: bytes, now: int) -> bool:
-        msg = can.Message(
-            arbitration_id=SDO_RX_BASE + k.node_id, data=sdo_download(index, sub, raw), is_extended_id=False
-        )
-        if not self._send(msg):
-            return False
-        k.pending[(index, sub)] = now
-        if k.first_request_ns is None:
-            k.first_request_ns = now
-        return True
-
-    def _expire(self, now: int) -> None:
-        for k in self._controllers.values():
-            late = [key for key, t in k.pending.items() if now - t > self._sdo_timeout_ns]
-            for key in late:
-                del k.pending[key]
-                self.ctx.count("sdo_timeouts")
-                if key[0] == self.profile.roboteq.command_index:
-                    self._cmd_changed = True  # the controller may not have it: send it again
 
     # -- receiving ---------------------------------------------------------------------------
     def _drain(self, now: int) -> None:
@@ -447,95 +319,29 @@ class CanNode(Node):
             self.ctx.count("foreign_frames")
             return
         cid = msg.arbitration_id
-        k = self._by_answer_id.get(cid)
-        if k is not None:
-            self._on_sdo_answer(k, bytes(msg.data), now, self._received_ns(msg, now)[0])
+        payload = bytes(msg.data)
+        if cid in self.roboteq.frame_ids:
+            got = self.roboteq.handle(cid, payload, now, self._received_ns(msg, now)[0], self._estop)
+            if self.roboteq.heard:
+                self.roboteq.heard = False
+                self._bus_off = False
+            self._take_command_lost()
+            if got:
+                self._maybe_publish_odometry()
             return
-        k = self._by_tpdo_id.get(cid)
-        if k is not None:
-            self._on_tpdo(k, bytes(msg.data), now, self._received_ns(msg, now)[0])
-            return
-        m = self._sbg.get(cid)
-        if m is not None:
-            self._on_sbg(m, bytes(msg.data), now, *self._received_ns(msg, now))
+        if cid in self.sbg.frames:
+            compass = self.sbg.handle(cid, payload, now, *self._received_ns(msg, now), self._late_s)
+            if compass is not None:
+                self.ctx.publish("sensors/compass", compass)
             return
         self.ctx.count("foreign_frames")  # other devices on the bus: not ours, not an error
 
-    def _on_sdo_answer(self, k: _Controller, payload: bytes, now: int, rx_ns: int) -> None:
-        ans = parse_sdo_answer(payload)
-        if ans is None:
-            self.ctx.count(f"bad_frame:sdo_{k.name}")
-            return
-        key = (ans.index, ans.subindex)
-        if key not in k.pending:
-            self.ctx.count(f"unexpected_sdo:{k.name}")  # late (timed out) or not ours
-            return
-        del k.pending[key]
-        k.last_answer_ns = now
-        self._bus_off = False
-        r = self.profile.roboteq
-        if ans.kind == "abort":
-            self.ctx.count(f"sdo_aborts:{k.name}")
-            if ans.index == r.command_index:
-                self._cmd_changed = True  # refused: again at the next tick (at most every 10 ms)
-            self.ctx.set_detail(
-                f"last_abort:{k.name}", f"0x{ans.index:04X}:{ans.subindex} 0x{ans.abort_code:08X}"
-            )
-            return
-        if ans.kind == "download":
-            if ans.index == r.estop_index and self._estop:
-                k.estop_acked = True
-            elif ans.index == r.release_index:
-                k.release_pending = False
-            return
-        # An upload: a speed reading.
-        side = next((s for s in SIDES if r.channels[s] == ans.subindex), None)
-        if ans.index != r.speed_index or side is None:
-            self.ctx.count(f"unexpected_sdo:{k.name}")
-            return
-        var = self.profile.var(r.speed_index, ans.subindex)
-        if len(ans.data) != len(var) // 8:
-            self.ctx.count(f"bad_frame:speed_{k.name}")
-            return
-        rpm = int(var.decode_raw(ans.data))
-        if abs(rpm) > r.max_feedback_rpm:
-            self.ctx.count(f"bad_value:speed_{k.name}")
-            return
-        k.speed_rpm[side] = (rpm, rx_ns)
-        self._maybe_publish_odometry()
-
-    def _on_tpdo(self, k: _Controller, payload: bytes, now: int, rx_ns: int) -> None:
-        """TPDO1 of `k`: both channels' speeds at once, read when it was sent."""
-        if len(payload) != self._tpdo_len:
-            self.ctx.count(f"bad_frame:tpdo_{k.name}")
-            return
-        r = self.profile.roboteq
-        readings = {}
-        for side, (var, start, end) in self._tpdo_speeds.items():
-            rpm = int(var.decode_raw(payload[start:end]))
-            if abs(rpm) > r.max_feedback_rpm:
-                self.ctx.count(f"bad_value:speed_{k.name}")
-                return
-            readings[side] = (rpm, rx_ns)
-        k.speed_rpm.update(readings)
-        k.last_answer_ns = k.tpdo_ns = now
-        self._bus_off = False
-        self._maybe_publish_odometry()
-
     def _maybe_publish_odometry(self) -> None:
         """Publish once all four wheels answered this cycle, stamped when the last answer arrived."""
-        since = self._last_odom_ns if self._last_odom_ns is not None else -1
-        speeds: dict[str, list[float]] = {s: [] for s in SIDES}
-        stamp = since
-        for k in self._controllers.values():
-            for side in SIDES:
-                reading = k.speed_rpm.get(side)
-                if reading is None or reading[1] <= since:
-                    return  # wait for all four wheels of this cycle
-                speeds[side].append(self.profile.rpm_to_wheel(reading[0], side, self._radius_m))
-                stamp = max(stamp, reading[1])
-        left = sum(speeds["left"]) / len(speeds["left"])
-        right = sum(speeds["right"]) / len(speeds["right"])
+        reading = self.roboteq.side_speeds(self._last_odom_ns if self._last_odom_ns is not None else -1)
+        if reading is None:
+            return
+        left, right, stamp = reading
         self._last_odom_ns = stamp
         self._fb_outstanding = False
         self.ctx.publish(
@@ -546,60 +352,6 @@ class CanNode(Node):
                 v_right_m_s=right,
                 speed_m_s=(left + right) / 2.0,
                 turn_rate_rad_s=(right - left) / self._track_m,
-            ),
-        )
-
-    def _on_sbg(self, m: Any, payload: bytes, now: int, rx_ns: int, bus_stamped: bool) -> None:
-        short = m.name.removeprefix("SBG_ECAN_MSG_").lower()
-        if len(payload) != m.length:
-            self.ctx.count(f"bad_frame:{short}")
-            return
-        try:
-            values = m.decode(payload, decode_choices=False)
-        except Exception:  # cantools' DecodeError and friends
-            self.ctx.count(f"bad_frame:{short}")
-            return
-        for sig in m.signals:
-            v = values[sig.name]
-            lo, hi = sig.minimum, sig.maximum
-            if (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
-                self.ctx.count(f"bad_value:{short}")
-                return
-        self._sbg_handlers[m.name](values, now, rx_ns, bus_stamped)
-
-    def _fresh(self, item: tuple[Any, int] | None, now: int) -> Any:
-        return item[0] if item is not None and now - item[1] <= self._stale_ns else None
-
-    def _on_gyro(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
-        self._yaw_rate = (self.profile.sbg.rate_sign * values["GYRO_Z"], rx_ns)
-
-    def _on_orientation_acc(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
-        self._yaw_acc = (values["YAW_ACC"], rx_ns)
-
-    def _on_status(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
-        self._heading_valid = (bool(values["HEADING_VALID"]), rx_ns)
-
-    def _on_euler(self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool) -> None:
-        valid = self._fresh(self._heading_valid, now)
-        if valid is False:
-            self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
-            return
-        s = self.profile.sbg
-        heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
-        acc = self._fresh(self._yaw_acc, now)
-        accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
-        rate = self._fresh(self._yaw_rate, now)
-        if rate is not None and self._late_s > 0.0 and not bus_stamped:
-            accuracy += abs(rate) * self._late_s
-            self.ctx.count("compass_late_widened")
-        self._last_compass_ns = now
-        self.ctx.publish(
-            "sensors/compass",
-            Compass(
-                stamp_ns=rx_ns,
-                heading_rad=heading,
-                rate_rad_s=0.0 if rate is None else rate,
-                accuracy_rad=min(accuracy, math.pi),
             ),
         )
 
@@ -622,8 +374,7 @@ class CanNode(Node):
             return
         self.ctx.count("bus_opens")
         self._send_streak = self._recv_streak = 0
-        for k in self._controllers.values():
-            k.pending.clear()
+        self.roboteq.forget_pending()
 
     def _schedule_reopen(self, now: int, delay_s: float | None = None) -> None:
         delay = self._backoff_s if delay_s is None else delay_s
@@ -665,7 +416,8 @@ class CanNode(Node):
         silent = {k.name: k.silent(now, self._silent_ns) for k in self._controllers.values()}
         for name, s in silent.items():
             self.ctx.set_detail(f"{name}_silent", int(s))
-        compass_age = None if self._last_compass_ns is None else (now - self._last_compass_ns) / NS
+        last = self.sbg.last_compass_ns
+        compass_age = None if last is None else (now - last) / NS
         self.ctx.set_detail("compass_age_s", -1.0 if compass_age is None else round(compass_age, 3))
         self.ctx.set_detail("deadman", int(not self._active(now)))
         compass_missing = (compass_age is None and now - self._started_ns > COMPASS_STALE_S * NS) or (

@@ -293,45 +293,13 @@ def attach_lockstep(lockstep: Any, host: Any) -> None:
     lockstep.at(node.next_event_ns(), fire)
 
 
-# -- the CAN emulator seam (sim/can_emulator.py, by the CAN engineer) ---------------------------
-class SaturnPlant:
-    """The emulator's `Plant` view of our Saturn: targets in, true wheel speeds and heading out.
-
-    The world integrates the robot itself (`step_plant=False`): `step` is a no-op here.
-    """
-
-    def __init__(self, world: World) -> None:
-        self.world = world
-
-    def set_wheel_targets(self, targets: Any, now_ns: int) -> None:
-        fl, fr, bl, br = targets
-        self.world.robot.command(0.5 * (fl + bl), 0.5 * (fr + br))
-
-    def wheel_speeds(self) -> Any:
-        from tileloc.sim.can_emulator import Wheels
-
-        r = self.world.robot
-        return Wheels(r.wheel_left_m_s, r.wheel_right_m_s, r.wheel_left_m_s, r.wheel_right_m_s)
-
-    def heading_rad(self) -> float:
-        return self.world.robot.pose.heading_rad
-
-    def yaw_rate_rad_s(self) -> float:
-        return self.world.robot.turn_rate_rad_s
-
-    def step(self, now_ns: int) -> None:
-        pass
-
-    def pose(self) -> tuple[float, float, float]:
-        p = self.world.robot.pose
-        return p.x_m, p.y_m, p.heading_rad
-
-
+# -- the CAN emulator seam (sim/can_emulator.py) ----------------------------------------------
 def make_emulator(config: Config, world: World) -> Any:
     """The Saturn CAN emulator on the driver's bus (can.interface/channel), fed by `world`."""
     import can
 
     from tileloc.sim.can_emulator import SaturnCanEmulator
+    from tileloc.sim.world import WorldPlant
 
     # canopen's SDO server logs every transfer at INFO: hundreds of lines a second, and the time
     # to format them. The emulator's own counters say what happened.
@@ -341,7 +309,7 @@ def make_emulator(config: Config, world: World) -> Any:
     # The emulator's frames carry its device time (tileloc_local keeps them; sim/canbus.py).
     extra = {"preserve_timestamps": True} if c.interface == "tileloc_local" else {}
     bus = can.Bus(interface=c.interface, channel=c.channel, bitrate=c.bitrate, **extra)
-    return SaturnCanEmulator(bus, config, SaturnPlant(world), step_plant=False, start_ns=world.t_ns)
+    return SaturnCanEmulator(bus, config, WorldPlant(world), step_plant=False, start_ns=world.t_ns)
 
 
 def emulator_rate_hz(config: Config) -> float:

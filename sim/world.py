@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -225,3 +226,63 @@ class World:
     def odometry_message(self) -> Odometry:
         r = self.robot
         return self.odometry.message(self.t_ns, r.wheel_left_m_s, r.wheel_right_m_s)
+
+
+# -- the plant the Saturn CAN emulator drives (sim/can_emulator.py) -------------------------------
+class Wheels(NamedTuple):
+    """Speeds of the four wheels, m/s, positive forwards."""
+
+    front_left: float
+    front_right: float
+    back_left: float
+    back_right: float
+
+    def side(self, controller: str, side: str) -> float:
+        return getattr(self, f"{controller}_{side}")
+
+
+ZERO_WHEELS = Wheels(0.0, 0.0, 0.0, 0.0)
+
+
+class Plant(Protocol):
+    """What the CAN emulator needs of the robot: targets in, true wheel speeds and heading out."""
+
+    def set_wheel_targets(self, targets: Wheels, now_ns: int) -> None: ...
+    def wheel_speeds(self) -> Wheels: ...
+    def heading_rad(self) -> float: ...
+    def yaw_rate_rad_s(self) -> float: ...
+    def step(self, now_ns: int) -> None: ...
+
+
+class WorldPlant:
+    """The emulator's `Plant` view of a `World`'s Saturn: one robot model for the sim and the emulator.
+
+    Both wheels of a side move together in `Saturn`, so a side's target is the mean of its two
+    wheels' and each wheel reads back its side's speed. In `tileloc sim` the world integrates the
+    robot in its own loop (the emulator is built with `step_plant=False`); the standalone emulator
+    steps it here.
+    """
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+
+    def set_wheel_targets(self, targets: Wheels, now_ns: int) -> None:
+        fl, fr, bl, br = targets
+        self.world.robot.command(0.5 * (fl + bl), 0.5 * (fr + br))
+
+    def wheel_speeds(self) -> Wheels:
+        r = self.world.robot
+        return Wheels(r.wheel_left_m_s, r.wheel_right_m_s, r.wheel_left_m_s, r.wheel_right_m_s)
+
+    def heading_rad(self) -> float:
+        return self.world.robot.pose.heading_rad
+
+    def yaw_rate_rad_s(self) -> float:
+        return self.world.robot.turn_rate_rad_s
+
+    def step(self, now_ns: int) -> None:
+        self.world.step_to(now_ns)
+
+    def pose(self) -> tuple[float, float, float]:
+        p = self.world.robot.pose
+        return p.x_m, p.y_m, p.heading_rad

@@ -15,10 +15,16 @@ from tileloc.drivers.can import CanNode
 from tileloc.runtime.config import load_config
 from tileloc.runtime.lockstep import NS, Lockstep
 from tileloc.runtime.messages import Estop, WheelCommand, encode
-from tileloc.sim.can_emulator import SaturnCanEmulator, SkidSteerPlant, Wheels, parse_fault
+from tileloc.sim.can_emulator import SaturnCanEmulator, parse_fault
+from tileloc.sim.world import World, WorldPlant
 
 MS = 1_000_000
-QUIET = ["compass.noise_std_rad=0", "odometry.noise_std_m_s=0", "compass.bias_rad=0"]
+QUIET = [
+    "compass.noise_std_rad=0",
+    "odometry.noise_std_m_s=0",
+    "compass.bias_rad=0",
+    "sim.yaw_disturbance_rad_s=0",
+]
 
 
 class Dev:
@@ -80,15 +86,16 @@ def test_out_of_range_command_and_unknown_object_are_aborted(dev: Dev) -> None:
 
 
 def test_speed_reads_follow_the_wheels_in_motor_rpm(dev: Dev) -> None:
-    dev.write(2, 0x2000, 1, 400)  # back left
-    dev.write(2, 0x2000, 2, -400)  # back right, mirrored: forwards too
+    for node in (1, 2):  # the world's Saturn moves both wheels of a side together
+        dev.write(node, 0x2000, 1, 400)  # left
+        dev.write(node, 0x2000, 2, -400)  # right, mirrored: forwards too
     dev.run(500)  # the wheels settle (50 ms lag)
     left = struct.unpack("<i", dev.read(2, 0x2103, 1)[4:])[0]
     right = struct.unpack("<i", dev.read(2, 0x2103, 2)[4:])[0]
     assert left == pytest.approx(400, abs=1) and right == pytest.approx(-400, abs=1)
     v = dev.emu.plant.wheel_speeds()
-    assert v.back_left == pytest.approx(400 * 2 * math.pi * 0.2 / 60 / 20, rel=1e-3)
-    assert v.front_left == 0.0
+    assert v.back_left == pytest.approx(400 * 2 * math.pi * 0.2 / 60 / 20, rel=5e-3)  # still settling
+    assert v.front_left == v.back_left
 
 
 def test_the_controllers_own_watchdog_stops_the_motors(dev: Dev) -> None:
@@ -110,7 +117,7 @@ def test_emergency_shutdown_latches_until_released(dev: Dev) -> None:
 
 
 def test_compass_frames_at_their_rate_carry_the_heading(dev: Dev) -> None:
-    dev.emu.plant.heading = 1.0  # type: ignore[attr-defined]
+    dev.emu.plant.world.robot.pose.heading_rad = 1.0  # type: ignore[attr-defined]
     dev.run(1000)
     frames = dev.frames()
     euler = [m for m in frames if m.arbitration_id == 0x132]
@@ -122,8 +129,9 @@ def test_compass_frames_at_their_rate_carry_the_heading(dev: Dev) -> None:
 
 
 def test_tpdo1_carries_both_channels_speeds_at_the_set_rate(dev: Dev) -> None:
-    dev.write(2, 0x2000, 1, 400)  # back left
-    dev.write(2, 0x2000, 2, -400)  # back right, mirrored: forwards too
+    for node in (1, 2):  # the world's Saturn moves both wheels of a side together
+        dev.write(node, 0x2000, 1, 400)  # left
+        dev.write(node, 0x2000, 2, -400)  # right, mirrored: forwards too
     dev.run(500)  # the wheels settle
     dev.frames()
     dev.run(400)
@@ -183,18 +191,25 @@ def test_delayed_frames_arrive_late(dev: Dev) -> None:
     assert [m for m in dev.frames() if m.arbitration_id == 0x581]
 
 
-def test_skid_steer_kinematics() -> None:
-    cfg = load_config(overrides=["robot.initial_pose=[0, 0, 0]"])
-    p = SkidSteerPlant(cfg, tau_s=1e-6)
-    p.set_wheel_targets(Wheels(0.5, 0.5, 0.5, 0.5), 0)
-    for i in range(1, 1001):
-        p.step(i * MS)
-    assert p.pose() == pytest.approx((0.5, 0.0, 0.0), abs=1e-3)
-    p.set_wheel_targets(Wheels(-0.275, 0.275, -0.275, 0.275), 0)  # ω = 0.55/0.55 = 1 rad/s
-    for i in range(1001, 2001):
-        p.step(i * MS)
-    assert p.heading_rad() == pytest.approx(1.0, abs=1e-3)
-    assert p.yaw_rate_rad_s() == pytest.approx(1.0)
+def test_the_standalone_emulator_drives_the_worlds_robot() -> None:
+    # One robot model: the emulator's own plant is sim/world.py's Saturn, stepped by poll().
+    ch = f"emu-{uuid.uuid4().hex}"
+    cfg = load_config(overrides=[f"can.channel={ch}", "robot.initial_pose=[0, 0, 0]", "odometry.slip=0"])
+    emu = SaturnCanEmulator(can.Bus(interface="virtual", channel=ch), cfg)
+    try:
+        assert isinstance(emu.plant, WorldPlant) and isinstance(emu.plant.world, World)
+        for c in emu.controllers.values():  # both controllers commanded forwards, as SDOs would
+            c.commands = {1: 500, 2: -500}
+        for i in range(1, 1001):
+            emu.roboteq.controllers["front"].last_cmd_ns = emu.roboteq.controllers["back"].last_cmd_ns = (
+                i * MS
+            )
+            emu.poll(i * MS)
+        x, y, _ = emu.plant.pose()
+        assert x > 0.1 and abs(y) < 0.02
+        assert emu.plant.world.t_ns == 1000 * MS
+    finally:
+        emu.bus.shutdown()
 
 
 def test_parse_fault() -> None:

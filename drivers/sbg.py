@@ -1,0 +1,111 @@
+"""The SBG Ellipse on CAN: DBC frames (cantools, `saturn_sbg.dbc`) → `Compass` messages.
+
+Why it is built this way:
+- Frames are decoded with the DBC the emulator encodes with, and each signal's min|max range is
+  enforced: a frame of wrong length or carrying a value outside it is dropped and counted
+  (`bad_frame:*`, `bad_value:*`), never published.
+- The heading is published on EKF_EULER; the rate, the accuracy and the status that qualify it
+  arrive in their own frames and are used only while fresh (`sbg.stale_s`).
+- Readings are stamped with the bus's receive time where it is usable (the node decides that);
+  where it is not and the drain came late, the heading's accuracy widens by the turn the lateness
+  may hide (`late_s`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from tileloc.drivers.can_profile import CanProfile
+from tileloc.runtime.messages import Compass
+
+
+def wrap_angle(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+class SbgDecoder:
+    """The compass state between frames, and the `Compass` each EKF_EULER frame makes."""
+
+    def __init__(self, profile: CanProfile, base_id: int, bound_rad: float, ctx: Any) -> None:
+        self.profile = profile
+        self.ctx = ctx
+        self._bound_rad = bound_rad
+        self._stale_ns = int(profile.sbg.stale_s * 1e9)
+        self.frames = profile.sbg_frames(base_id)
+        self._handlers = {
+            "SBG_ECAN_MSG_EKF_EULER": self._on_euler,
+            "SBG_ECAN_MSG_EKF_ORIENTATION_ACC": self._on_orientation_acc,
+            "SBG_ECAN_MSG_IMU_GYRO": self._on_gyro,
+            "SBG_ECAN_MSG_STATUS_03": self._on_status,
+        }
+        # (value, received at ns)
+        self._yaw_rate: tuple[float, int] | None = None
+        self._yaw_acc: tuple[float, int] | None = None
+        self._heading_valid: tuple[bool, int] | None = None
+        self.last_compass_ns: int | None = None
+
+    def handle(
+        self, cid: int, payload: bytes, now: int, rx_ns: int, bus_stamped: bool, late_s: float
+    ) -> Compass | None:
+        """The Compass that SBG frame `cid` completes, or None (not SBG, bad, or not a heading)."""
+        m = self.frames.get(cid)
+        if m is None:
+            return None
+        short = m.name.removeprefix("SBG_ECAN_MSG_").lower()
+        if len(payload) != m.length:
+            self.ctx.count(f"bad_frame:{short}")
+            return None
+        try:
+            values = m.decode(payload, decode_choices=False)
+        except Exception:  # cantools' DecodeError and friends
+            self.ctx.count(f"bad_frame:{short}")
+            return None
+        for sig in m.signals:
+            v = values[sig.name]
+            lo, hi = sig.minimum, sig.maximum
+            if (lo is not None and v < lo - 1e-9) or (hi is not None and v > hi + 1e-9):
+                self.ctx.count(f"bad_value:{short}")
+                return None
+        return self._handlers[m.name](values, now, rx_ns, bus_stamped, late_s)
+
+    def _fresh(self, item: tuple[Any, int] | None, now: int) -> Any:
+        return item[0] if item is not None and now - item[1] <= self._stale_ns else None
+
+    def _on_gyro(
+        self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
+    ) -> None:
+        self._yaw_rate = (self.profile.sbg.rate_sign * values["GYRO_Z"], rx_ns)
+
+    def _on_orientation_acc(
+        self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
+    ) -> None:
+        self._yaw_acc = (values["YAW_ACC"], rx_ns)
+
+    def _on_status(
+        self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
+    ) -> None:
+        self._heading_valid = (bool(values["HEADING_VALID"]), rx_ns)
+
+    def _on_euler(
+        self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
+    ) -> Compass | None:
+        valid = self._fresh(self._heading_valid, now)
+        if valid is False:
+            self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
+            return None
+        s = self.profile.sbg
+        heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
+        acc = self._fresh(self._yaw_acc, now)
+        accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
+        rate = self._fresh(self._yaw_rate, now)
+        if rate is not None and late_s > 0.0 and not bus_stamped:
+            accuracy += abs(rate) * late_s
+            self.ctx.count("compass_late_widened")
+        self.last_compass_ns = now
+        return Compass(
+            stamp_ns=rx_ns,
+            heading_rad=heading,
+            rate_rad_s=0.0 if rate is None else rate,
+            accuracy_rad=min(accuracy, math.pi),
+        )
