@@ -10,6 +10,12 @@ Why it is built this way:
 - Three parts: the Roboteq client (`tileloc.drivers.roboteq`: SDO commands, TPDO/SDO speeds),
   the SBG decoder (`tileloc.drivers.sbg`: DBC frames → Compass), and this node on top, which
   owns the bus (open, reopen with backoff, health), the command cycle and the deadman.
+- CANopen devices (see `tileloc.drivers.roboteq`): NMT Start at start and after a controller's
+  boot-up, pre-operational (`nmt_on_stop`) at stop; a controller whose heartbeat is lost, or that
+  reports a fault its outputs cannot be trusted with, stops both sides (a skid-steer pair must
+  never drive one-sided); overheat or over-current derates both sides alike. EMCY frames go out
+  on `can/emcy`, telemetry on `sensors/power`, and all of it into health (`nmt:<controller>`,
+  `heartbeat:<controller>`, `faults:<controller>`, `compass_valid`, ...; deploy/README.md).
 - Safety: motors are commanded 0 on start, on stop(), on `cmd/estop` (plus Roboteq's latching
   Emergency Shutdown, released on `stop=false`), and when no fresh `cmd/wheels` came within the
   deadman hold (`can.deadman_s` − an 80 ms margin for the tick, the bus and a late scheduler, so
@@ -41,10 +47,18 @@ import math
 import can
 
 from tileloc.drivers.can_profile import SIDES, CanProfile, load_profile, node_ids
-from tileloc.drivers.roboteq import RoboteqClient
+from tileloc.drivers.roboteq import (
+    BATTERY_VOLTS_KEY,
+    FAULT_FLAGS_KEY,
+    MOTOR_AMPS_KEYS,
+    TEMPERATURE_KEY,
+    RoboteqClient,
+    emcy_kind,
+    fault_names,
+)
 from tileloc.drivers.sbg import SbgDecoder
 from tileloc.runtime.config import Config
-from tileloc.runtime.messages import Estop, Odometry, WheelCommand
+from tileloc.runtime.messages import Emcy, Estop, Odometry, Power, WheelCommand
 from tileloc.runtime.node import Context, Input, Node
 
 NS = 1_000_000_000
@@ -72,7 +86,7 @@ class CanNode(Node):
         "cmd/wheels": "on_wheels",
         "cmd/estop": Input("on_estop", latest=False, depth=8),
     }
-    outputs = ("sensors/compass", "sensors/odometry")
+    outputs = ("sensors/compass", "sensors/odometry", "sensors/power", "can/emcy")
     tick_hz = 200.0  # replaced by can.poll_hz
 
     def __init__(self, config: Config, ctx: Context) -> None:
@@ -121,6 +135,10 @@ class CanNode(Node):
         self._drain_ns: int | None = None  # node time of the previous drain
         self._late_s = 0.0  # how much later than its period the current drain came
         self._started_ns = 0
+        self._telemetry_period_ns = int(r.telemetry_period_s * NS)
+        self._next_telemetry_ns = 0
+        self._limit = 1.0  # what the devices allow: both sides' commands scaled by this, 0 = stop
+        self._limit_why = ""
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -128,6 +146,8 @@ class CanNode(Node):
         self._started_ns = now
         self._open_bus(now)
         self._send_commands(now, force_zero=True)  # whatever the motors did before: stop them
+        self.roboteq.start_all(now)  # CiA 301: PDOs (TPDO1 speeds) flow only in Operational
+        self._next_telemetry_ns = now + self._telemetry_period_ns
         self._next_cmd_ns = now + self._cmd_period_ns
         self._next_fb_ns = now
         self._update_health(now)
@@ -137,6 +157,7 @@ class CanNode(Node):
         self._cmd_ref_ns = None
         if self.bus is not None:
             self._send_commands(now, force_zero=True)
+            self.roboteq.leave_all()
             try:
                 self.bus.shutdown()
             except Exception as exc:  # shutting down anyway
@@ -204,6 +225,8 @@ class CanNode(Node):
         self._drain(now)
         self.roboteq.expire(now)
         self._take_command_lost()
+        self.roboteq.watch_heartbeats(now)
+        self._apply_limit()
         if (
             self._next_cmd_ns - now > 2 * self._cmd_period_ns
             or self._next_fb_ns - now > 2 * self._fb_period_ns
@@ -219,8 +242,20 @@ class CanNode(Node):
         if now >= self._next_fb_ns:
             self._query_speeds(now)
             self._next_fb_ns = max(self._next_fb_ns + self._fb_period_ns, now + 1)
+        if now >= self._next_telemetry_ns:
+            self.roboteq.query_telemetry(now)
+            self._next_telemetry_ns = max(self._next_telemetry_ns + self._telemetry_period_ns, now + 1)
         self.roboteq.keep_estop(self._estop, now)
         self._update_health(now)
+
+    def _apply_limit(self) -> None:
+        """Take the devices' limit; a changed one reaches the controllers at once."""
+        factor, why = self.roboteq.limit()
+        if factor != self._limit:
+            self.ctx.count(f"limit:{why or 'cleared'}")
+            self.ctx.log.warning("limit", f"can: commands x{factor:g} ({why or 'devices fine again'})")
+            self._cmd_changed = True
+        self._limit, self._limit_why = factor, why
 
     def _take_command_lost(self) -> None:
         if self.roboteq.command_lost:
@@ -249,7 +284,7 @@ class CanNode(Node):
         look older than the last one), until the clock caught up (tileloc faults: clock_step_back).
         """
         self.ctx.count("clock_steps")
-        self._next_cmd_ns = self._next_fb_ns = now
+        self._next_cmd_ns = self._next_fb_ns = self._next_telemetry_ns = now
         self._last_cycle_ns = None
         self._last_odom_ns = None
         self._fb_outstanding = False
@@ -259,7 +294,10 @@ class CanNode(Node):
         """Whether the robot may move now: a fresh command and no estop (the deadman)."""
         # A command from the future (the clock stepped back since) is not fresh: 0 <= age.
         return (
-            not self._estop and self._cmd_ref_ns is not None and 0 <= now - self._cmd_ref_ns <= self._hold_ns
+            not self._estop
+            and self._limit > 0.0
+            and self._cmd_ref_ns is not None
+            and 0 <= now - self._cmd_ref_ns <= self._hold_ns
         )
 
     def _wanted_commands(self, now: int, force_zero: bool) -> dict[str, int]:
@@ -267,6 +305,8 @@ class CanNode(Node):
             return dict.fromkeys(SIDES, 0)
         out: dict[str, int] = {}
         for side, v in zip(SIDES, self._cmd_m_s, strict=True):
+            if self._limit < 1.0:
+                v *= self._limit  # both sides alike: the robot keeps its curve, slower
             raw = self.profile.wheel_to_command(v, side, self._radius_m)
             clamped = min(max(raw, self._cmd_lo), self._cmd_hi)
             if clamped != raw:
@@ -328,6 +368,7 @@ class CanNode(Node):
             self._take_command_lost()
             if got:
                 self._maybe_publish_odometry()
+            self._device_news(msg, now)
             return
         if cid in self.sbg.frames:
             compass = self.sbg.handle(cid, payload, now, *self._received_ns(msg, now), self._late_s)
@@ -335,6 +376,48 @@ class CanNode(Node):
                 self.ctx.publish("sensors/compass", compass)
             return
         self.ctx.count("foreign_frames")  # other devices on the bus: not ours, not an error
+
+    def _device_news(self, msg: can.Message, now: int) -> None:
+        """What a controller's frame told beyond speeds: a reboot, a telemetry set, an EMCY."""
+        rob = self.roboteq
+        while rob.rebooted:
+            k = rob.rebooted.pop()
+            self.ctx.log.warning("boot", f"can: controller {k.name} (node {k.node_id}) booted (boot-up message)")
+            if self._moving:
+                self._cmd_changed = True  # it lost its command: the current one again, now
+            if self._estop:
+                k.estop_acked = False  # and its Emergency Shutdown latch: set it again
+        while rob.power_ready:
+            k = rob.power_ready.pop()
+            flags = int(rob.value(k, FAULT_FLAGS_KEY) or 0)
+            self.ctx.publish(
+                "sensors/power",
+                Power(
+                    stamp_ns=now,
+                    controller=k.name,
+                    battery_v=float(rob.value(k, BATTERY_VOLTS_KEY) or 0.0),
+                    motor_a=[float(rob.value(k, key) or 0.0) for key in MOTOR_AMPS_KEYS],
+                    temperature_c=float(rob.value(k, TEMPERATURE_KEY) or 0.0),
+                    fault_flags=flags,
+                    faults=fault_names(flags),
+                ),
+            )
+        while rob.emcys:
+            k, e = rob.emcys.pop(0)
+            self.ctx.publish(
+                "can/emcy",
+                Emcy(
+                    stamp_ns=self._received_ns(msg, now)[0],
+                    controller=k.name,
+                    node_id=k.node_id,
+                    error_code=e.code,
+                    error_register=e.register,
+                    manufacturer=list(e.data),
+                    description=e.get_desc(),
+                ),
+            )
+            self.ctx.log.warning("emcy", f"can: EMCY from {k.name}: 0x{e.code:04X} {e.get_desc()}")
+        self._apply_limit()
 
     def _maybe_publish_odometry(self) -> None:
         """Publish once all four wheels answered this cycle, stamped when the last answer arrived."""
@@ -416,9 +499,34 @@ class CanNode(Node):
         silent = {k.name: k.silent(now, self._silent_ns) for k in self._controllers.values()}
         for name, s in silent.items():
             self.ctx.set_detail(f"{name}_silent", int(s))
+        rob = self.roboteq
+        for k in self._controllers.values():
+            self.ctx.set_detail(f"nmt:{k.name}", k.nmt)
+            self.ctx.set_detail(f"heartbeat:{k.name}", "lost" if k.heartbeat_lost else "ok")
+            self.ctx.set_detail(f"faults:{k.name}", fault_names(int(rob.value(k, FAULT_FLAGS_KEY) or 0)))
+            for name, key in (("battery_v", BATTERY_VOLTS_KEY), ("temperature_c", TEMPERATURE_KEY)):
+                v = rob.value(k, key)
+                self.ctx.set_detail(f"{name}:{k.name}", -1.0 if v is None else round(v, 2))
+            amps = [rob.value(k, key) for key in MOTOR_AMPS_KEYS]
+            self.ctx.set_detail(
+                f"motor_a:{k.name}", max((abs(a) for a in amps if a is not None), default=-1.0)
+            )
+            active = k.emcy.active
+            self.ctx.set_detail(
+                f"emcy:{k.name}",
+                ""
+                if not active
+                else f"0x{active[-1].code:04X} {emcy_kind(active[-1].code)}: {active[-1].get_desc()}",
+            )
+        self.ctx.set_detail("limit", self._limit)
+        self.ctx.set_detail("limit_reason", self._limit_why)
+        valid = self.sbg.heading_valid(now)
+        self.ctx.set_detail("compass_mode", self.sbg.mode)
         last = self.sbg.last_compass_ns
         compass_age = None if last is None else (now - last) / NS
         self.ctx.set_detail("compass_age_s", -1.0 if compass_age is None else round(compass_age, 3))
+        fresh = compass_age is not None and compass_age <= COMPASS_STALE_S
+        self.ctx.set_detail("compass_valid", bool(fresh and valid is not False))
         self.ctx.set_detail("deadman", int(not self._active(now)))
         compass_missing = (compass_age is None and now - self._started_ns > COMPASS_STALE_S * NS) or (
             compass_age is not None and compass_age > COMPASS_STALE_S
@@ -434,8 +542,14 @@ class CanNode(Node):
             status = "bus-error"
         elif self._estop:
             status = "estop"
+        elif any(k.heartbeat_lost for k in self._controllers.values()):
+            status = "degraded"  # a controller is gone: both sides held at 0
+        elif self._limit == 0.0:
+            status = "fault"  # a controller reports a fault: both sides held at 0
         elif any(silent.values()) or compass_missing:
             status = "degraded"
+        elif self._limit < 1.0:
+            status = "derated"
         else:
             status = "ok"
         self.ctx.set_status(status)

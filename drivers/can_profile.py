@@ -13,6 +13,7 @@ executor must never do, so the driver runs a non-blocking client over these help
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from dataclasses import dataclass
@@ -36,6 +37,8 @@ SDO_RX_BASE = 0x600
 SDO_TX_BASE = 0x580
 TPDO1_BASE = 0x180  # CiA 301 predefined connection set: TPDO1 on 0x180 + node
 FEEDBACK_MODES = ("auto", "sdo", "tpdo")
+NMT_ON_STOP = ("pre-operational", "stopped", "none")
+HEARTBEAT_INDEX = 0x1017  # CiA 301 producer heartbeat time, ms
 SDO_HEAD = struct.Struct("<BHB")
 SDO_ABORT = struct.Struct("<BHBL")
 CCS_DOWNLOAD = 1  # client command specifiers (top 3 bits of byte 0)
@@ -70,6 +73,17 @@ class RoboteqProfile:
     # The objects TPDO1 carries, in order: (index, subindex); sizes come from the EDS.
     tpdo_map: tuple[tuple[int, int], ...] = ()
     tpdo_configured: bool = False  # (emulator) the controllers send TPDO1 every 1/odometry.rate_hz
+    # CANopen device management (see saturn_can.yaml).
+    nmt_start: bool = True
+    nmt_on_stop: str = "pre-operational"
+    heartbeat_ms: int = 0  # the controllers' producer heartbeat time (EDS 0x1017), 0 = none
+    heartbeat_misses: float = 3.0
+    boots_operational: bool = True
+    telemetry_period_s: float = 0.5
+    temp_derate_c: float = 70.0
+    temp_stop_c: float = 85.0
+    amps_derate_a: float = 40.0
+    derate_factor: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -184,6 +198,7 @@ def load_profile_file(path: str) -> CanProfile:
         silent_s=_get(tree, "roboteq.silent_s", p),
         max_feedback_rpm=_get(tree, "roboteq.max_feedback_rpm", p),
         **_tpdo_keys(tree, p, _get(tree, "roboteq.speed_index", p, int), r["channels"]),
+        **_device_keys(tree, p),
     )
     sbg = SbgProfile(
         heading_sign=_get(tree, "sbg.heading_sign", p),
@@ -230,6 +245,10 @@ def load_profile_file(path: str) -> CanProfile:
             db.get_message_by_name(name)
         except KeyError:
             raise ProfileError(f"{dbc}: no message {name}") from None
+    if "heartbeat_ms" not in tree["roboteq"]:
+        hb = od.get(HEARTBEAT_INDEX)
+        default = getattr(hb, "default", None)
+        roboteq = dataclasses.replace(roboteq, heartbeat_ms=int(default or 0))
     profile = CanProfile(path=p, roboteq=roboteq, sbg=sbg, db=db, od=od)
     if profile.tpdo_size() > 8:
         raise ProfileError(f"{p}: roboteq.tpdo_map: {profile.tpdo_size()} bytes, a TPDO carries at most 8")
@@ -258,6 +277,31 @@ def _tpdo_keys(tree: dict[str, Any], p: Path, speed_index: int, channels: dict[s
                 f"{p}: roboteq.tpdo_configured = {rob['tpdo_configured']!r} is not true or false"
             )
         out["tpdo_configured"] = rob["tpdo_configured"]
+    return out
+
+
+def _device_keys(tree: dict[str, Any], p: Path) -> dict[str, Any]:
+    """The optional CANopen device-management keys (NMT, heartbeat, telemetry, derating)."""
+    rob = tree["roboteq"]
+    out: dict[str, Any] = {}
+    for key in ("nmt_start", "boots_operational"):
+        if key in rob:
+            if not isinstance(rob[key], bool):
+                raise ProfileError(f"{p}: roboteq.{key} = {rob[key]!r} is not true or false")
+            out[key] = rob[key]
+    if "nmt_on_stop" in rob:
+        v = str(rob["nmt_on_stop"])
+        if v not in NMT_ON_STOP:
+            raise ProfileError(f"{p}: roboteq.nmt_on_stop = {v!r}: choose one of {', '.join(NMT_ON_STOP)}")
+        out["nmt_on_stop"] = v
+    if "heartbeat_ms" in rob:
+        out["heartbeat_ms"] = _get(tree, "roboteq.heartbeat_ms", p, int)
+    for key in ("heartbeat_misses", "telemetry_period_s", "temp_derate_c", "temp_stop_c", "amps_derate_a",
+                "derate_factor"):  # fmt: skip
+        if key in rob:
+            out[key] = _get(tree, f"roboteq.{key}", p)
+    if not 0.0 <= out.get("derate_factor", 0.5) <= 1.0:
+        raise ProfileError(f"{p}: roboteq.derate_factor must lie in [0, 1]")
     return out
 
 

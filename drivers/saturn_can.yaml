@@ -35,6 +35,23 @@ roboteq:
   # (emulator) Whether the controllers are set up to send TPDO1 (every 1/odometry.rate_hz); false:
   # they send none and are read by queries, as unconfigured ones would be.
   tpdo_configured: true
+  # CANopen device management (CiA 301). Controllers boot pre-operational and send PDOs only once
+  # an NMT Start puts them in Operational: the driver sends it at start and after each boot-up
+  # message (0x700 + id, 0x00), and again when a heartbeat says a controller is not Operational.
+  nmt_start: true
+  nmt_on_stop: pre-operational   # what the driver leaves them in at shutdown: pre-operational | stopped | none
+  # heartbeat_ms: 100          # their producer heartbeat time; default: 0x1017 in the EDS (0 = none sent)
+  heartbeat_misses: 3        # a controller silent for this many heartbeat periods is lost: both sides stop
+  # (emulator) true: the controllers enter Operational by themselves (Roboteq's CAN autostart);
+  # false: CiA 301 pre-operational until the driver's NMT Start.
+  boots_operational: true
+  # Telemetry, read by SDO every telemetry_period_s: fault flags 0x2112, battery volts 0x210D:2,
+  # motor amps 0x2100:1/2, MCU temperature 0x210F:1 (health/can and sensors/power).
+  telemetry_period_s: 0.5
+  temp_derate_c: 70          # a controller this hot (or flagging overheat): both sides at derate_factor
+  temp_stop_c: 85            # this hot: both sides stopped
+  amps_derate_a: 40          # a motor drawing this much (or an EMCY current error): derated
+  derate_factor: 0.5
 
 sbg:
   # SBG yaw is in NED (clockwise from north, z down); tileloc headings turn counter-clockwise:

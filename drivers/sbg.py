@@ -6,6 +6,13 @@ Why it is built this way:
   (`bad_frame:*`, `bad_value:*`), never published.
 - The heading is published on EKF_EULER; the rate, the accuracy and the status that qualify it
   arrive in their own frames and are used only while fresh (`sbg.stale_s`).
+- The EKF's status (STATUS_03: SOLUTION_MODE, HEADING_VALID) qualifies every heading until the
+  next status is due: a heading is published only while the last status says the solution has a
+  heading (AHRS or better, heading valid). Once a status has been heard, a status overdue by
+  `STATUS_MISSES` periods withholds the heading too; a unit that never sends STATUS_03 (not
+  configured to) is trusted as before and counted `compass_no_status`. A withheld heading is
+  simply not published: the localizer integrates each fix once, so without fixes its heading set
+  grows with the odometry's turn bound, and it never reuses a stale heading.
 - Readings are stamped with the bus's receive time where it is usable (the node decides that);
   where it is not and the drain came late, the heading's accuracy widens by the turn the lateness
   may hide (`late_s`).
@@ -18,6 +25,11 @@ from typing import Any
 
 from tileloc.drivers.can_profile import CanProfile
 from tileloc.runtime.messages import Compass
+
+# SBG sbgECom solution modes (STATUS_03 SOLUTION_MODE): below AHRS there is no heading.
+SOLUTION_MODES = {0: "uninitialized", 1: "vertical_gyro", 2: "ahrs", 3: "nav_velocity", 4: "nav_position"}
+MIN_HEADING_MODE = 2
+STATUS_MISSES = 2.5  # status periods after which a heard status is overdue
 
 
 def wrap_angle(a: float) -> float:
@@ -42,7 +54,9 @@ class SbgDecoder:
         # (value, received at ns)
         self._yaw_rate: tuple[float, int] | None = None
         self._yaw_acc: tuple[float, int] | None = None
-        self._heading_valid: tuple[bool, int] | None = None
+        self._status_ns = int(STATUS_MISSES * profile.sbg.status_period_s * 1e9)
+        self._status: tuple[bool, int] | None = None  # (heading usable, received at ns)
+        self.mode = "unknown"  # the last status's solution mode
         self.last_compass_ns: int | None = None
 
     def handle(
@@ -85,15 +99,28 @@ class SbgDecoder:
     def _on_status(
         self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
     ) -> None:
-        self._heading_valid = (bool(values["HEADING_VALID"]), rx_ns)
+        mode = int(values["SOLUTION_MODE"])
+        self.mode = SOLUTION_MODES.get(mode, f"mode_{mode}")
+        usable = bool(values["HEADING_VALID"]) and mode >= MIN_HEADING_MODE
+        self._status = (usable, now)
+
+    def heading_valid(self, now: int) -> bool | None:
+        """What the last status says of the heading now: usable, not, or None (no status heard)."""
+        if self._status is None:
+            return None
+        usable, at = self._status
+        return usable and 0 <= now - at <= self._status_ns
 
     def _on_euler(
         self, values: dict[str, float], now: int, rx_ns: int, bus_stamped: bool, late_s: float
     ) -> Compass | None:
-        valid = self._fresh(self._heading_valid, now)
+        valid = self.heading_valid(now)
         if valid is False:
-            self.ctx.count("compass_heading_invalid")  # the EKF says its heading is not usable
+            # the EKF says its heading is not usable (or its status stopped saying it is)
+            self.ctx.count("compass_heading_invalid")
             return None
+        if valid is None:
+            self.ctx.count("compass_no_status")
         s = self.profile.sbg
         heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
         acc = self._fresh(self._yaw_acc, now)

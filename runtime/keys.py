@@ -17,6 +17,8 @@ KEYS: dict[str, tuple[type, str]] = {
     "camera/image": (m.Image, "downward camera frame, mono8 + JSON header"),
     "sensors/compass": (m.Compass, "absolute heading and its accuracy"),
     "sensors/odometry": (m.Odometry, "wheel speeds, speed u1 and turn rate u2"),
+    "sensors/power": (m.Power, "a motor controller's battery volts, motor amps, temperature, fault flags"),
+    "can/emcy": (m.Emcy, "a CANopen emergency (EMCY) from a CAN device, decoded"),
     "cmd/wheels": (m.WheelCommand, "wanted left/right wheel speeds"),
     "cmd/estop": (m.Estop, "emergency stop (stop=true) and resume (stop=false)"),
     "state/observation": (m.Observation, "tile parameters y ± bound from one frame"),

@@ -19,6 +19,8 @@ Interval = tuple[float, float]  # [lo, hi]
 Box = tuple[Interval, Interval, Interval]  # ([x_m], [y_m], [heading_rad])
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
 MAX_LIST = 4096
+# A health detail: a figure, a word, a flag, or a list of names (a controller's fault flags).
+DetailValue = float | int | str | bool | list[str]
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -89,6 +91,28 @@ class Compass(Message, kw_only=True):
     heading_rad: float
     rate_rad_s: float = 0.0
     accuracy_rad: Annotated[float, msgspec.Meta(gt=0, le=math.pi)]
+
+
+class Power(Message, kw_only=True):
+    """sensors/power: one motor controller's supply and load, read by the CAN driver at ~2 Hz."""
+
+    controller: str
+    battery_v: float
+    motor_a: list[float]  # per motor channel, signed as the controller reports it
+    temperature_c: float
+    fault_flags: NonNegInt = 0  # the controller's raw fault bits (Roboteq FF, object 0x2112)
+    faults: list[str] = []  # their names, [] when fine
+
+
+class Emcy(Message, kw_only=True):
+    """can/emcy: a CANopen emergency frame (EMCY, 0x80 + node id) from a device, decoded."""
+
+    controller: str
+    node_id: NonNegInt
+    error_code: NonNegInt  # CiA 301 error code; 0 = error reset (the device is fine again)
+    error_register: NonNegInt  # object 0x1001's bits at the time
+    manufacturer: list[int]  # the five manufacturer-specific bytes
+    description: str = ""
 
 
 class Odometry(Message, kw_only=True):
@@ -186,7 +210,7 @@ class Health(Message, kw_only=True):
     dropped: dict[str, int] = {}
     published: dict[str, int] = {}
     status: str = "ok"
-    detail: dict[str, float | int | str] = {}
+    detail: dict[str, DetailValue] = {}
 
 
 class ImageHeader(Message, kw_only=True):

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 from tileloc.runtime.config import Config
 from tileloc.runtime.keys import message_type
-from tileloc.runtime.messages import DecodeError, Health, Message, decode
+from tileloc.runtime.messages import DecodeError, DetailValue, Health, Message, decode
 
 log = logging.getLogger("tileloc.node")
 
@@ -65,7 +65,7 @@ class Context:
         detail = self._host.detail
         detail[counter] = int(detail.get(counter, 0)) + n
 
-    def set_detail(self, name: str, value: float | int | str) -> None:
+    def set_detail(self, name: str, value: DetailValue) -> None:
         self._host.detail[name] = value
 
     def set_status(self, status: str) -> None:
@@ -153,7 +153,7 @@ class NodeHost:
         self.rejected: dict[str, int] = {}
         self.dropped: dict[str, int] = {}
         self.published: dict[str, int] = {}
-        self.detail: dict[str, float | int | str] = {}
+        self.detail: dict[str, DetailValue] = {}
         self.seqs: dict[str, int] = {}
         self.status = "ok"
         self.rlog = RateLimitedLog(logging.getLogger(f"tileloc.{self.name}"))

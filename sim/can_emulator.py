@@ -23,6 +23,9 @@ Standalone, in real time, on a socketcan bus (vcan0 on a laptop, or inside the V
     tileloc can-emulator --channel vcan0
 
 Faults (`Faults`): `silent` devices ("front", "back", "compass") neither answer nor send;
+`overtemp` / `overcurrent` controllers run hot (95 °C: overheat flag, EMCY 0x4210) or draw 60 A
+more (EMCY 0x2310); `reboot` controllers restart now (boot-up, pre-operational unless
+`roboteq.boots_operational`); `sbg_invalid` makes the SBG report no valid heading;
 `error_frame_hz` error frames per second (class `error_class`, Linux can/error.h bits);
 `corrupt_fraction` of outgoing frames truncated or carrying out-of-range values; `delay_s`
 added to every outgoing frame.
@@ -65,11 +68,17 @@ class Faults:
     error_class: int = CAN_ERR_BUSERROR
     corrupt_fraction: float = 0.0
     delay_s: float = 0.0
+    overtemp: set[str] = field(default_factory=set)  # controllers
+    overcurrent: set[str] = field(default_factory=set)
+    reboot: set[str] = field(default_factory=set)  # controllers to restart (once: emptied when done)
+    sbg_invalid: bool = False
 
     def set(self, key: str, value: str) -> None:
         """`key=value` from a command line: silent=front,compass | error_frame_hz=50 | ..."""
-        if key == "silent":
-            self.silent = {s for s in value.split(",") if s}
+        if key in ("silent", "overtemp", "overcurrent", "reboot"):
+            setattr(self, key, {s for s in value.split(",") if s})
+        elif key == "sbg_invalid":
+            self.sbg_invalid = value.strip().lower() in ("1", "true", "yes")
         elif key in ("error_frame_hz", "corrupt_fraction", "delay_s"):
             setattr(self, key, float(value))
         elif key == "error_class":
@@ -117,6 +126,7 @@ class SaturnCanEmulator:
         self._next_tpdo_ns = start_ns
         self._delayed: list[tuple[int, int, can.Message]] = []
         self._order = itertools.count()
+        self._booted = False
 
     def start_at(self, t_ns: int) -> None:
         """Begin the device clock at `t_ns` (the simulator's world starts after its slow setup)."""
@@ -132,6 +142,16 @@ class SaturnCanEmulator:
     def poll(self, now_ns: int) -> None:
         """Handle every frame received so far, advance the robot, send what is due by `now_ns`."""
         self._set_now(now_ns)
+        if not self._booted:  # power-on: the controllers' boot-up messages
+            self._booted = True
+            self.roboteq.boot_all(now_ns)
+        f = self.faults
+        for name in sorted(f.reboot):
+            if name in self.controllers:
+                self.roboteq.boot(self.controllers[name])
+        f.reboot = set()
+        self.roboteq.overtemp, self.roboteq.overcurrent = f.overtemp, f.overcurrent
+        self.sbg.heading_valid = not f.sbg_invalid
         for _ in range(10_000):
             try:
                 msg = self.bus.recv(timeout=0)
@@ -141,9 +161,11 @@ class SaturnCanEmulator:
             if msg is None:
                 break
             self.handle(msg)
-        self.plant.set_wheel_targets(self.roboteq.targets(), now_ns)
+        targets = self.roboteq.targets()
+        self.plant.set_wheel_targets(targets, now_ns)
         if self.step_plant:
             self.plant.step(now_ns)
+        self.roboteq.update_telemetry(now_ns, targets, f.silent)
         self._send_periodic(now_ns)
         self._release_delayed(now_ns)
 
@@ -153,8 +175,11 @@ class SaturnCanEmulator:
     def handle(self, msg: can.Message) -> None:
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
             return
+        if msg.arbitration_id == 0:  # NMT
+            self.roboteq.on_nmt(bytes(msg.data), self.faults.silent)
+            return
         k = self.roboteq.by_request_id.get(msg.arbitration_id)
-        if k is None or k.name in self.faults.silent:
+        if k is None or k.name in self.faults.silent or not self.roboteq.serves_sdo(k):
             return
         if len(msg.data) != 8:
             return  # CiA 301: SDO frames are 8 bytes; a real server ignores others
@@ -174,6 +199,7 @@ class SaturnCanEmulator:
             while self._next_tpdo_ns <= now:  # one frame for this instant, as for the compass
                 self._next_tpdo_ns += self._tpdo_period_ns
             self.roboteq.send_tpdos(f.silent)
+        self.roboteq.send_heartbeats(now, f.silent)
         if "compass" in f.silent:
             self.sbg.hold(now)
             return
@@ -226,6 +252,8 @@ class SaturnCanEmulator:
         due = [self.sbg.next_due_ns()]
         if self._tpdo_period_ns:
             due.append(self._next_tpdo_ns)
+        if self.roboteq.next_heartbeat_ns is not None:
+            due.append(self.roboteq.next_heartbeat_ns)
         if self._next_error_ns is not None:
             due.append(self._next_error_ns)
         if self._delayed:
@@ -256,6 +284,7 @@ class SaturnCanEmulator:
             "commands_received": len(self.command_log),
             "motor_commands": {f"{c}_{s}": v for (c, s), v in self.motor_commands().items()},
             "watchdog_tripped": {n: k.watchdog_tripped for n, k in self.controllers.items()},
+            "nmt": {n: k.nmt for n, k in self.controllers.items()},
             "pose": list(getattr(self.plant, "pose", lambda: (math.nan,) * 3)()),
         }
 
@@ -276,7 +305,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (default: until ^C)")
     p.add_argument("--fault", action="append", type=parse_fault, default=[], metavar="T:KEY=VALUE",
                    help="inject a fault T s after start: silent=front,back,compass | error_frame_hz=N | "
-                        "error_class=0x40 | corrupt_fraction=F | delay_s=S | clear")  # fmt: skip
+                        "error_class=0x40 | corrupt_fraction=F | delay_s=S | overtemp=front | "
+                        "overcurrent=back | reboot=front | sbg_invalid=1 | clear")  # fmt: skip
     p.add_argument("--log", metavar="FILE", help="write every received motor command as JSON lines at exit")
     p.add_argument("--control-stdin", action="store_true",
                    help="read faults from stdin, one KEY=VALUE a line (e.g. silent=back, clear=), applied at once")  # fmt: skip

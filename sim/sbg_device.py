@@ -48,6 +48,7 @@ class SbgDevice:
         self.next_compass_ns = start_ns
         self.next_status_ns = start_ns
         self.heading_valid = True
+        self._reported_valid = True
 
     def start_at(self, t_ns: int) -> None:
         self.next_compass_ns = self.next_status_ns = t_ns
@@ -57,11 +58,15 @@ class SbgDevice:
         self.next_compass_ns = max(self.next_compass_ns, now)
 
     def send_due(self, now: int) -> None:
+        if self.heading_valid != self._reported_valid:
+            self.next_status_ns = min(self.next_status_ns, now)  # a change is reported at once
         while self.next_status_ns <= now:
             self.next_status_ns += self._status_period_ns
+            self._reported_valid = self.heading_valid
+            # Without a heading solution the EKF falls back to vertical gyro (roll, pitch only).
             self._send(self._status, {
-                "SOLUTION_MODE": 2, "ATTITUDE_VALID": 1, "HEADING_VALID": int(self.heading_valid),
-                "SOLUTION_FLAGS": 0, "HEAVE_STATUS": 0,
+                "SOLUTION_MODE": 2 if self.heading_valid else 1, "ATTITUDE_VALID": 1,
+                "HEADING_VALID": int(self.heading_valid), "SOLUTION_FLAGS": 0, "HEAVE_STATUS": 0,
             })  # fmt: skip
         if self.next_compass_ns <= now:
             # One sample for this instant, however many periods passed (a sensor does not replay).

@@ -33,6 +33,10 @@ class Rig:
         self.out: list[tuple[int, str, Any]] = []
         # Sees the driver's first frames; keeps the stamps `send` gives, like a kernel receive time.
         self.dev = can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True)
+        # Heartbeats the rig plays for each controller (node id → NMT state, None: silent), every
+        # 100 ms of rig time (the EDS's producer time), as a live Operational Roboteq sends them.
+        self.heartbeats: dict[int, int | None] = {1: 5, 2: 5}
+        self._next_heartbeat_ns = self.t_ns
         self.host = NodeHost(CanNode, self.config, lambda: self.t_ns, self._send)
         self.node: CanNode = self.host.node  # type: ignore[assignment]
         self.host.start()
@@ -43,6 +47,11 @@ class Rig:
     def tick(self, n: int = 1, dt_ms: float = 5.0) -> None:
         for _ in range(n):
             self.t_ns += int(dt_ms * MS)
+            if self.t_ns >= self._next_heartbeat_ns:
+                self._next_heartbeat_ns = self.t_ns + 100 * MS
+                for node, state in self.heartbeats.items():
+                    if state is not None:
+                        self.send(0x700 + node, bytes([state]))
             self.host.tick()
 
     def deliver(self, path: str, msg: Any) -> bool:

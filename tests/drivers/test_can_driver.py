@@ -377,7 +377,7 @@ def test_stale_rate_and_accuracy_are_not_used(rig: Rig) -> None:
 
 
 def test_no_compass_while_the_ekf_says_heading_invalid(rig: Rig) -> None:
-    status = dict(SOLUTION_MODE=1, ATTITUDE_VALID=1, SOLUTION_FLAGS=0, HEAVE_STATUS=0)
+    status = dict(SOLUTION_MODE=2, ATTITUDE_VALID=1, SOLUTION_FLAGS=0, HEAVE_STATUS=0)
     sbg(rig, "SBG_ECAN_MSG_STATUS_03", HEADING_VALID=0, **status)
     sbg(rig, "SBG_ECAN_MSG_EKF_EULER", ROLL=0, PITCH=0, YAW=0.2)
     rig.tick()

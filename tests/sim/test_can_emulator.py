@@ -124,8 +124,8 @@ def test_compass_frames_at_their_rate_carry_the_heading(dev: Dev) -> None:
     assert len(euler) == pytest.approx(50, abs=1)  # compass.rate_hz over 1 s
     yaw = struct.unpack("<hhh", bytes(euler[-1].data))[2] * 1e-4
     assert yaw == pytest.approx(-1.0, abs=1e-4)  # NED: clockwise
-    # the SBG's four frames, and each controller's TPDO1
-    assert {m.arbitration_id for m in frames} == {0x102, 0x122, 0x132, 0x133, 0x181, 0x182}
+    # the SBG's four frames, and each controller's TPDO1 and heartbeat
+    assert {m.arbitration_id for m in frames} == {0x102, 0x122, 0x132, 0x133, 0x181, 0x182, 0x701, 0x702}
 
 
 def test_tpdo1_carries_both_channels_speeds_at_the_set_rate(dev: Dev) -> None:
@@ -198,6 +198,7 @@ def test_the_standalone_emulator_drives_the_worlds_robot() -> None:
     emu = SaturnCanEmulator(can.Bus(interface="virtual", channel=ch), cfg)
     try:
         assert isinstance(emu.plant, WorldPlant) and isinstance(emu.plant.world, World)
+        emu.poll(0)  # power-on: the controllers boot
         for c in emu.controllers.values():  # both controllers commanded forwards, as SDOs would
             c.commands = {1: 500, 2: -500}
         for i in range(1, 1001):
