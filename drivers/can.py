@@ -417,6 +417,8 @@ class CanNode(Node):
                 ),
             )
             self.ctx.log.warning("emcy", f"can: EMCY from {k.name}: 0x{e.code:04X} {e.get_desc()}")
+            # How bad it is (how hot, how many amps) is in the telemetry: read it now, not in 0.5 s.
+            self._next_telemetry_ns = min(self._next_telemetry_ns, now)
         self._apply_limit()
 
     def _maybe_publish_odometry(self) -> None:

@@ -132,6 +132,11 @@ class RoboteqDevices:
         self._heartbeat_ns = int(r.heartbeat_ms * 1_000_000)
         self.next_heartbeat_ns: int | None = None  # set at boot
         self._telemetry_ns: int | None = None
+        self.boots_operational = r.boots_operational  # the device-side switch, from the profile
+        # When each controller last booted, and sent its first TPDO1 since (the driver's NMT
+        # Start reached it): what `tileloc faults` times.
+        self.boot_ns: dict[str, int] = {}
+        self.first_tpdo_ns: dict[str, int | None] = {}
         self.overtemp: set[str] = set()  # controllers forced hot (a fault the emulator injects)
         self.overcurrent: set[str] = set()
 
@@ -143,7 +148,9 @@ class RoboteqDevices:
         k.shutdown = False
         k.emcy_sent = frozenset()
         self._emit(0x700 + k.node.id, b"\x00")
-        k.nmt = OPERATIONAL if self.profile.roboteq.boots_operational else PRE_OPERATIONAL
+        k.nmt = OPERATIONAL if self.boots_operational else PRE_OPERATIONAL
+        self.boot_ns[k.name] = self.now_ns
+        self.first_tpdo_ns[k.name] = None
 
     def boot_all(self, now_ns: int) -> None:
         for k in self.controllers.values():
@@ -290,3 +297,5 @@ class RoboteqDevices:
                 continue
             data = b"".join(k.node.get_data(i, sub) for i, sub in self.profile.roboteq.tpdo_map)
             self._emit(cob_id, data)
+            if self.first_tpdo_ns.get(k.name) is None:
+                self.first_tpdo_ns[k.name] = self.now_ns
