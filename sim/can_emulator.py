@@ -307,6 +307,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="inject a fault T s after start: silent=front,back,compass | error_frame_hz=N | "
                         "error_class=0x40 | corrupt_fraction=F | delay_s=S | overtemp=front | "
                         "overcurrent=back | reboot=front | sbg_invalid=1 | clear")  # fmt: skip
+    p.add_argument("--boot-preoperational", action="store_true",
+                   help="the controllers boot pre-operational (CiA 301) instead of the profile's "
+                        "roboteq.boots_operational: no TPDOs until the driver's NMT Start")  # fmt: skip
     p.add_argument("--log", metavar="FILE", help="write every received motor command as JSON lines at exit")
     p.add_argument("--control-stdin", action="store_true",
                    help="read faults from stdin, one KEY=VALUE a line (e.g. silent=back, clear=), applied at once")  # fmt: skip
@@ -326,6 +329,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"can-emulator: cannot open {args.interface}:{channel}: {exc}", file=sys.stderr)
         return 1
     emu = SaturnCanEmulator(bus, config)
+    if args.boot_preoperational:
+        emu.roboteq.boots_operational = False
     stopping = False
 
     def on_signal(*_: object) -> None:

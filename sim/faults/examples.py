@@ -41,6 +41,17 @@ def example(path: str, stamp_ns: int) -> Any:
         m.Setpoint: lambda: m.Setpoint(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0, speed_m_s=0, t_s=0),
         m.Truth: lambda: m.Truth(stamp_ns=stamp_ns, x_m=0, y_m=0, heading_rad=0),
         m.Health: lambda: m.Health(stamp_ns=stamp_ns, node="x"),
+        m.Power: lambda: m.Power(
+            stamp_ns=stamp_ns, controller="front", battery_v=25.0, motor_a=[1.0, 1.0], temperature_c=35.0
+        ),
+        m.Emcy: lambda: m.Emcy(
+            stamp_ns=stamp_ns,
+            controller="front",
+            node_id=1,
+            error_code=0x4210,
+            error_register=9,
+            manufacturer=[1, 0, 0, 0, 0],
+        ),
         m.Image: lambda: m.Image(
             m.ImageHeader(stamp_ns=stamp_ns, width=64, height=48), np.full((48, 64), 128, np.uint8)
         ),

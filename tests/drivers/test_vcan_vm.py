@@ -76,6 +76,21 @@ def test_feedback_and_compass_come_back(vm_result: dict) -> None:
 
 
 @pytest.mark.timeout(1600)
+def test_nmt_start_brings_controllers_booted_preoperational_up(vm_result: dict) -> None:
+    # The emulator boots them pre-operational (no TPDOs): TPDO feedback above needs the NMT Start.
+    assert vm_result["nmt_after_start"] == ["operational", "operational"]
+    assert vm_result["heartbeat_after_start"] == ["ok", "ok"]
+    assert vm_result["boot_ups_front"] >= 2  # power-on and the reboot, each answered by a Start
+    assert vm_result["nmt_after_reboot"] == "operational" and vm_result["feedback_after_reboot"] == "tpdo"
+
+
+@pytest.mark.timeout(1600)
+def test_heartbeat_loss_holds_the_other_controller_at_zero(vm_result: dict) -> None:
+    assert "lost" in vm_result["silent_heartbeat"]
+    assert vm_result["silent_front_commands"] > 0 and vm_result["silent_front_nonzero"] == 0
+
+
+@pytest.mark.timeout(1600)
 def test_deadman_zeroes_every_channel_within_250_ms(vm_result: dict) -> None:
     assert vm_result["deadman_channels"] == 4
     assert vm_result["deadman_latency_s"] <= 0.25

@@ -109,7 +109,7 @@ def main() -> int:
     # moves a measurement: the sniffer reads kernel stamps, the deadman counts from the stamp.
     procs["emulator"] = subprocess.Popen(
         [PY, "-m", "tileloc.sim.can_emulator", "--interface", "socketcan", "--channel", "vcan0",
-         "--control-stdin", *sets],
+         "--control-stdin", "--boot-preoperational", *sets],
         env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(NICE),
     )  # fmt: skip
     procs["can"] = subprocess.Popen([*cli, "run", "can", *sets], env=env)
@@ -162,6 +162,11 @@ def main() -> int:
         result["startup_s"] = round(time.time() - t_boot, 1)
         log(f"driver up after {result['startup_s']} s")
         pump(1.0)
+        # 0. The controllers booted pre-operational: the driver's NMT Start brought them up.
+        last_h = health_since(0)[-1]
+        result["nmt_after_start"] = [last_h.detail.get(f"nmt:{c}") for c in ("front", "back")]
+        result["heartbeat_after_start"] = [last_h.detail.get(f"heartbeat:{c}") for c in ("front", "back")]
+        log(f"NMT after start: {result['nmt_after_start']}")
 
         # 1. Drive: commands on the bus, speeds and compass back.
         t = time.time()
@@ -200,10 +205,17 @@ def main() -> int:
         log(f"driver ticks late by up to {result['tick_late_ms']} ms while driving")
 
         # 3. A silent controller, then error frames and corrupted payloads, from the emulator.
+        # The back controller's heartbeat stops: the driver holds the front one at 0 too.
         fault("silent=back")
         t = time.time()
         pump(8.0, (0.2, 0.2))
         result["silent_health"] = [(h.status, h.detail.get("back_silent")) for h in health_since(t)]
+        result["silent_heartbeat"] = [h.detail.get("heartbeat:back") for h in health_since(t)]
+        # Kernel stamps: past the consumer's timeout (3 x 100 ms) and a slow guest's margin.
+        front = [c for c in sniffer.motor_commands(t + 1.5) if c[1] == 1]
+        result["silent_front_commands"] = len(front)
+        result["silent_front_nonzero"] = len([c for c in front if c[3] != 0])
+        log(f"heartbeat lost: {result['silent_front_nonzero']} non-zero of {len(front)} front commands")
         fault("silent=")
         fault("error_frame_hz=20")
         fault("corrupt_fraction=0.2")
@@ -217,6 +229,14 @@ def main() -> int:
         )
         fault("clear=")
         pump(2.0, (0.2, 0.2))
+        # A controller reboots (pre-operational again): the driver starts it from its boot-up.
+        fault("reboot=front")
+        t = time.time()
+        pump(3.0, (0.2, 0.2))
+        hs = health_since(t)
+        result["boot_ups_front"] = hs[-1].detail.get("boot_ups:front", 0) if hs else 0
+        result["nmt_after_reboot"] = hs[-1].detail.get("nmt:front") if hs else None
+        result["feedback_after_reboot"] = hs[-1].detail.get("feedback_front") if hs else None
 
         # 4. The interface goes down under the driver, then comes back.
         subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
