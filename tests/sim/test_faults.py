@@ -81,6 +81,8 @@ def report() -> dict:
     return run_suite(quick=True)
 
 
+CAN_DEVICE_SCENARIOS = ("can_emcy_overtemp", "can_heartbeat_lost", "can_preoperational_start")
+
 RESULT_KEYS = {
     "name", "survived", "family", "enclosure_rate", "max_time_lost_s", "recovery_time_s", "messages_rejected",
     "peak_memory_mb", "assumptions_hold", "failures", "scored", "excluded", "silently_wrong",
@@ -167,3 +169,16 @@ def test_a_crashed_localizer_is_restarted_and_resumes() -> None:
     mem = crash["peak_memory_mb"]
     assert isinstance(mem, dict) and {"localizer", "can"} <= set(mem)
     assert all(0 < v < 2048 and math.isfinite(v) for v in mem.values())
+
+
+def test_can_device_scenarios_survive_with_their_figures() -> None:
+    by = {s: SCENARIOS[s].scenario.run(True).as_dict() for s in CAN_DEVICE_SCENARIOS}
+    for name, s in by.items():
+        assert s["survived"] and s["enclosure_rate"] == 1.0, (name, s["failures"])
+    # Both sides stopped within the heartbeat timeout (3 x 100 ms, + a period) / a telemetry read.
+    assert 0.0 < by["can_heartbeat_lost"]["figures"]["time_to_stop_s"] <= 0.42
+    assert by["can_heartbeat_lost"]["figures"]["driven_samples_after_stop"] == 0
+    assert 0.0 <= by["can_emcy_overtemp"]["figures"]["time_to_stop_s"] <= 0.52
+    assert by["can_emcy_overtemp"]["figures"]["emcy_frames"] >= 1
+    f = by["can_preoperational_start"]["figures"]
+    assert f["time_to_tpdo_feedback_s"] <= 0.25 and f["time_to_tpdo_after_reset_s"] <= 0.25
