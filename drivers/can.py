@@ -53,7 +53,6 @@ from tileloc.drivers.roboteq import (
     MOTOR_AMPS_KEYS,
     TEMPERATURE_KEY,
     RoboteqClient,
-    emcy_kind,
     fault_names,
 )
 from tileloc.drivers.sbg import SbgDecoder
@@ -382,7 +381,9 @@ class CanNode(Node):
         rob = self.roboteq
         while rob.rebooted:
             k = rob.rebooted.pop()
-            self.ctx.log.warning("boot", f"can: controller {k.name} (node {k.node_id}) booted (boot-up message)")
+            self.ctx.log.warning(
+                "boot", f"can: controller {k.name} (node {k.node_id}) booted (boot-up message)"
+            )
             if self._moving:
                 self._cmd_changed = True  # it lost its command: the current one again, now
             if self._estop:
@@ -501,25 +502,7 @@ class CanNode(Node):
         silent = {k.name: k.silent(now, self._silent_ns) for k in self._controllers.values()}
         for name, s in silent.items():
             self.ctx.set_detail(f"{name}_silent", int(s))
-        rob = self.roboteq
-        for k in self._controllers.values():
-            self.ctx.set_detail(f"nmt:{k.name}", k.nmt)
-            self.ctx.set_detail(f"heartbeat:{k.name}", "lost" if k.heartbeat_lost else "ok")
-            self.ctx.set_detail(f"faults:{k.name}", fault_names(int(rob.value(k, FAULT_FLAGS_KEY) or 0)))
-            for name, key in (("battery_v", BATTERY_VOLTS_KEY), ("temperature_c", TEMPERATURE_KEY)):
-                v = rob.value(k, key)
-                self.ctx.set_detail(f"{name}:{k.name}", -1.0 if v is None else round(v, 2))
-            amps = [rob.value(k, key) for key in MOTOR_AMPS_KEYS]
-            self.ctx.set_detail(
-                f"motor_a:{k.name}", max((abs(a) for a in amps if a is not None), default=-1.0)
-            )
-            active = k.emcy.active
-            self.ctx.set_detail(
-                f"emcy:{k.name}",
-                ""
-                if not active
-                else f"0x{active[-1].code:04X} {emcy_kind(active[-1].code)}: {active[-1].get_desc()}",
-            )
+        self.roboteq.report_health()
         self.ctx.set_detail("limit", self._limit)
         self.ctx.set_detail("limit_reason", self._limit_why)
         valid = self.sbg.heading_valid(now)

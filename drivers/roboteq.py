@@ -286,6 +286,27 @@ class RoboteqClient:
             out.append((r.derate_factor, "over_current"))
         return out
 
+    def report_health(self) -> None:
+        """Each controller's NMT state, heartbeat, fault flags, telemetry and last EMCY, in health."""
+        for k in self.controllers.values():
+            self.ctx.set_detail(f"nmt:{k.name}", k.nmt)
+            self.ctx.set_detail(f"heartbeat:{k.name}", "lost" if k.heartbeat_lost else "ok")
+            self.ctx.set_detail(f"faults:{k.name}", fault_names(int(self.value(k, FAULT_FLAGS_KEY) or 0)))
+            for name, key in (("battery_v", BATTERY_VOLTS_KEY), ("temperature_c", TEMPERATURE_KEY)):
+                v = self.value(k, key)
+                self.ctx.set_detail(f"{name}:{k.name}", -1.0 if v is None else round(v, 2))
+            amps = [self.value(k, key) for key in MOTOR_AMPS_KEYS]
+            self.ctx.set_detail(
+                f"motor_a:{k.name}", max((abs(a) for a in amps if a is not None), default=-1.0)
+            )
+            active = k.emcy.active
+            self.ctx.set_detail(
+                f"emcy:{k.name}",
+                ""
+                if not active
+                else f"0x{active[-1].code:04X} {emcy_kind(active[-1].code)}: {active[-1].get_desc()}",
+            )
+
     def value(self, k: Controller, key: tuple[int, int]) -> float | None:
         """A telemetry reading in SI units (volts, amps, °C; flags as a number), None before one."""
         item = k.telemetry.get(key)
