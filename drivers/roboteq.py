@@ -42,6 +42,7 @@ from tileloc.drivers.can_profile import (
     sdo_download,
     sdo_upload,
 )
+from tileloc.units import NS
 
 NMT_ID = 0x000  # NMT commands: [command, node id] (node id 0 = all)
 HEARTBEAT_BASE = 0x700  # heartbeat and boot-up: 0x700 + node id, [state]
@@ -142,7 +143,7 @@ class RoboteqClient:
         }
         # "auto": a controller whose TPDOs stopped this long ago is queried again.
         self._tpdo_silent_ns = 3 * feedback_period_ns
-        self._sdo_timeout_ns = int(r.sdo_timeout_s * 1e9)
+        self._sdo_timeout_ns = int(r.sdo_timeout_s * NS)
         self._heartbeat_ns = int(r.heartbeat_ms * 1_000_000)
         self._lost_ns = int(r.heartbeat_misses * self._heartbeat_ns)
         self._by_heartbeat_id = {HEARTBEAT_BASE + k.node_id: k for k in self.controllers.values()}
@@ -433,7 +434,7 @@ class RoboteqClient:
         if len(payload) != 8:
             self.ctx.count(f"bad_frame:emcy_{k.name}")
             return
-        k.emcy.on_emcy(EMCY_BASE + k.node_id, payload, now / 1e9)
+        k.emcy.on_emcy(EMCY_BASE + k.node_id, payload, now / NS)
         del k.emcy.log[:-EMCY_LOG_KEEP]
         entry = k.emcy.log[-1]
         self.ctx.count(f"emcys:{k.name}")
@@ -455,7 +456,7 @@ class RoboteqClient:
         if ans.kind == "abort":
             self.ctx.count(f"sdo_aborts:{k.name}")
             if ans.index == r.command_index:
-                self.command_lost = True  # refused: again at the next tick (at most every 10 ms)
+                self.command_lost = True  # refused: again at the next tick (at most every COMMAND_MIN_GAP_S)
             self.ctx.set_detail(
                 f"last_abort:{k.name}", f"0x{ans.index:04X}:{ans.subindex} 0x{ans.abort_code:08X}"
             )

@@ -25,15 +25,12 @@ from typing import Any
 
 from tileloc.drivers.can_profile import CanProfile
 from tileloc.runtime.messages import Compass
+from tileloc.units import NS, wrap_pi_trig
 
 # SBG sbgECom solution modes (STATUS_03 SOLUTION_MODE): below AHRS there is no heading.
 SOLUTION_MODES = {0: "uninitialized", 1: "vertical_gyro", 2: "ahrs", 3: "nav_velocity", 4: "nav_position"}
 MIN_HEADING_MODE = 2
 STATUS_MISSES = 2.5  # status periods after which a heard status is overdue
-
-
-def wrap_angle(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 class SbgDecoder:
@@ -43,7 +40,7 @@ class SbgDecoder:
         self.profile = profile
         self.ctx = ctx
         self._bound_rad = bound_rad
-        self._stale_ns = int(profile.sbg.stale_s * 1e9)
+        self._stale_ns = int(profile.sbg.stale_s * NS)
         self.frames = profile.sbg_frames(base_id)
         self._handlers = {
             "SBG_ECAN_MSG_EKF_EULER": self._on_euler,
@@ -54,7 +51,7 @@ class SbgDecoder:
         # (value, received at ns)
         self._yaw_rate: tuple[float, int] | None = None
         self._yaw_acc: tuple[float, int] | None = None
-        self._status_ns = int(STATUS_MISSES * profile.sbg.status_period_s * 1e9)
+        self._status_ns = int(STATUS_MISSES * profile.sbg.status_period_s * NS)
         self._status: tuple[bool, int] | None = None  # (heading usable, received at ns)
         self.mode = "unknown"  # the last status's solution mode
         self.last_compass_ns: int | None = None
@@ -122,7 +119,7 @@ class SbgDecoder:
         if valid is None:
             self.ctx.count("compass_no_status")
         s = self.profile.sbg
-        heading = wrap_angle(s.heading_sign * values["YAW"] + s.heading_offset_rad)
+        heading = wrap_pi_trig(s.heading_sign * values["YAW"] + s.heading_offset_rad)
         acc = self._fresh(self._yaw_acc, now)
         accuracy = self._bound_rad if acc is None else max(s.accuracy_sigmas * acc, self._bound_rad)
         rate = self._fresh(self._yaw_rate, now)

@@ -53,10 +53,10 @@ from tileloc.runtime.config import Config
 from tileloc.sim.roboteq_device import CommandRecord, RoboteqDevices
 from tileloc.sim.sbg_device import SbgDevice
 from tileloc.sim.world import Plant, Wheels, World, WorldPlant
+from tileloc.units import NS
 
 __all__ = ["CommandRecord", "Faults", "SaturnCanEmulator", "Wheels", "parse_fault"]
 
-NS = 1_000_000_000
 CAN_ERR_BUSERROR = 0x80
 CAN_ERR_BUSOFF = 0x40
 

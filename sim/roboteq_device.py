@@ -31,8 +31,8 @@ from canopen.sdo.exceptions import SdoAbortedError
 from tileloc.drivers.can_profile import ABORT_VALUE_RANGE, SDO_RX_BASE, SIDES, CanProfile
 from tileloc.runtime.config import Config
 from tileloc.sim.world import Plant, Wheels
+from tileloc.units import NS
 
-NS = 1_000_000_000
 OPERATIONAL, PRE_OPERATIONAL, STOPPED, INITIALISING = 5, 127, 4, 0
 # Telemetry model: a 24 V pack (7S Li-ion, charged) with a 50 mΩ path to each controller.
 BATTERY_OPEN_V = 25.2

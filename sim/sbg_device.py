@@ -15,8 +15,7 @@ from typing import Any
 from tileloc.drivers.can_profile import CanProfile
 from tileloc.runtime.config import Config
 from tileloc.sim.world import Plant
-
-NS = 1_000_000_000
+from tileloc.units import NS
 
 
 class SbgDevice:
