@@ -27,6 +27,8 @@ nodes:
     outputs:
       sensors/odometry: odometry.rate_hz
       sensors/compass: compass.rate_hz
+      sensors/power: 2  # per controller: the profile's roboteq.telemetry_period_s
+      can/emcy: per EMCY frame
     tick: can.poll_hz
   localizer:
     what: vision and the guaranteed set (runtime/localizer_node.py)
