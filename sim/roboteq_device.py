@@ -43,6 +43,7 @@ AMPS_AT_SPEED = 6.0  # a motor cruising at the top wheel speed
 AMPS_PER_M_S_DEMAND = 40.0  # per m/s between target and wheel speed (accelerating, climbing)
 HEAT_C_PER_A2 = 0.05  # steady-state rise per amp² (the sum over both channels)
 THERMAL_TAU_S = 60.0
+TELEMETRY_STEP_NS = 10_000_000
 OVERTEMP_C = 95.0  # what an `overtemp` fault shows
 OVERHEAT_FLAG_C = 80.0  # the controller's own overheat threshold (FF bit 0)
 UNDERVOLTAGE_V = 20.0
@@ -185,6 +186,8 @@ class RoboteqDevices:
     # -- telemetry -------------------------------------------------------------------------------
     def update_telemetry(self, now_ns: int, targets: Wheels, silent: set[str]) -> None:
         """Amps from the load, volts from the amps, temperature from I²; EMCYs on flag changes."""
+        if self._telemetry_ns is not None and 0 <= now_ns - self._telemetry_ns < TELEMETRY_STEP_NS:
+            return  # the model is slow (seconds): every 10 ms is plenty, and a real-time poll per frame is not
         dt_s = 0.0 if self._telemetry_ns is None else max(0.0, (now_ns - self._telemetry_ns) / NS)
         self._telemetry_ns = now_ns
         speeds = self.plant.wheel_speeds()

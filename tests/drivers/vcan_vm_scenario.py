@@ -16,6 +16,7 @@ import queue
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
@@ -37,6 +38,10 @@ OVERRIDES = [
     "can.rate_hz=25", "can.poll_hz=100", "odometry.rate_hz=10", "compass.rate_hz=10",
 ]  # fmt: skip
 PY = sys.executable
+# The heartbeat consumer's timeout is 3 periods (300 ms) on the robot; the emulated CPUs stall a
+# process for longer than that now and then, which would read as a lost controller and stop the
+# robot. The guest gives it 10 periods: the same NMT/heartbeat logic, with room for TCG.
+HEARTBEAT_MISSES = 10
 NICE = 10
 T0 = time.time()
 
@@ -94,7 +99,26 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def guest_profile() -> str:
+    """The packaged CAN profile with the guest's heartbeat timeout (DBC and EDS by absolute path)."""
+    from tileloc.drivers.can_profile import PACKAGED_PROFILE
+
+    lines = []
+    for line in PACKAGED_PROFILE.read_text().splitlines():
+        if line.strip().startswith("heartbeat_misses:"):
+            line = f"  heartbeat_misses: {HEARTBEAT_MISSES}"
+        elif line.startswith(("dbc:", "eds:")):
+            name, file = line.split("#")[0].split(":")
+            line = f"{name}: {PACKAGED_PROFILE.parent / file.strip()}"
+        lines.append(line)
+    path = os.path.join(tempfile.mkdtemp(prefix="vcan-"), "profile.yaml")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path
+
+
 def main() -> int:
+    OVERRIDES.append(f"can.profile={guest_profile()}")
     config = load_config(overrides=OVERRIDES)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cli = [PY, "-m", "tileloc.runtime.cli"]
@@ -211,8 +235,8 @@ def main() -> int:
         pump(8.0, (0.2, 0.2))
         result["silent_health"] = [(h.status, h.detail.get("back_silent")) for h in health_since(t)]
         result["silent_heartbeat"] = [h.detail.get("heartbeat:back") for h in health_since(t)]
-        # Kernel stamps: past the consumer's timeout (3 x 100 ms) and a slow guest's margin.
-        front = [c for c in sniffer.motor_commands(t + 1.5) if c[1] == 1]
+        # Kernel stamps: past the consumer's timeout (HEARTBEAT_MISSES x 100 ms) and a slow guest's margin.
+        front = [c for c in sniffer.motor_commands(t + HEARTBEAT_MISSES * 0.1 + 1.0) if c[1] == 1]
         result["silent_front_commands"] = len(front)
         result["silent_front_nonzero"] = len([c for c in front if c[3] != 0])
         log(f"heartbeat lost: {result['silent_front_nonzero']} non-zero of {len(front)} front commands")
@@ -260,6 +284,13 @@ def main() -> int:
         t = time.time()
         procs["can"].terminate()
         result["can_exit"] = procs["can"].wait(20)
+        procs["emulator"].terminate()
+        try:
+            out, _ = procs["emulator"].communicate(timeout=20)
+            exits = [json.loads(ln) for ln in out.splitlines() if '"exit"' in ln]
+            result["emulator_exit"] = exits[-1] if exits else None
+        except (subprocess.TimeoutExpired, ValueError):
+            result["emulator_exit"] = None
         time.sleep(0.3)
         result["stop_zeros"] = len([c for c in sniffer.motor_commands(t) if c[3] == 0])
     finally:
