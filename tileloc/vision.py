@@ -25,156 +25,18 @@ the principal point, hardly bias y, and the fit's residuals give the bound. `est
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
 from tileloc import vision_kernels as kernels
+from tileloc.camera import CameraModel
 from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
 
 HALF_PI = math.pi / 2.0
 QUARTER_PI = math.pi / 4.0
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """A downward camera: image size, scale, optional intrinsics/distortion, and its mount on R.
-
-    `px_per_tile` is the scale at the principal point in ideal (undistorted) pixels along u.
-    `fx`, `fy` are only needed with lens distortion (to normalise pixels) or to describe the
-    perspective of a tilted camera; without them the renderer assumes a focal length of `width` px.
-    """
-
-    width: int
-    height: int
-    px_per_tile: float
-    fx: float | None = None
-    fy: float | None = None
-    cx: float | None = None
-    cy: float | None = None
-    dist: tuple[float, ...] | None = None
-    mount_offset_tiles: tuple[float, float] = (0.0, 0.0)
-    mount_yaw_rad: float = 0.0
-
-    def __post_init__(self) -> None:
-        if int(self.width) != self.width or int(self.height) != self.height:
-            raise ValueError(f"camera width/height must be integers, got {self.width}x{self.height}")
-        if self.width < 16 or self.height < 16:
-            raise ValueError(f"camera image too small: {self.width}x{self.height} (need at least 16x16)")
-        if not (math.isfinite(self.px_per_tile) and self.px_per_tile > 0):
-            raise ValueError(f"px_per_tile must be a positive finite number, got {self.px_per_tile}")
-        for name in ("fx", "fy"):
-            value = getattr(self, name)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be positive, got {value}")
-        if self.dist is not None:
-            if self.fx is None:
-                raise ValueError("lens distortion needs the focal length fx (to normalise pixel coordinates)")
-            if len(self.dist) not in (4, 5):
-                raise ValueError(f"dist must be OpenCV (k1, k2, p1, p2[, k3]), got {len(self.dist)} values")
-            object.__setattr__(self, "dist", tuple(float(d) for d in self.dist))
-        if len(self.mount_offset_tiles) != 2:
-            raise ValueError("mount_offset_tiles must be a pair (a1, a2) in tile units")
-        object.__setattr__(self, "mount_offset_tiles", tuple(float(a) for a in self.mount_offset_tiles))
-
-    # ----------------------------------------------------------------------------------------------
-    @property
-    def centre_px(self) -> tuple[float, float]:
-        """Principal point (cx, cy); the image centre (width−1)/2, (height−1)/2 unless given."""
-        cx = (self.width - 1) / 2.0 if self.cx is None else float(self.cx)
-        cy = (self.height - 1) / 2.0 if self.cy is None else float(self.cy)
-        return cx, cy
-
-    @property
-    def focal_px(self) -> tuple[float, float]:
-        """(fx, fy); fx defaults to the image width (a 53° horizontal field of view), fy to fx."""
-        fx = float(self.width) if self.fx is None else float(self.fx)
-        fy = fx if self.fy is None else float(self.fy)
-        return fx, fy
-
-    @property
-    def px_per_tile_v(self) -> float:
-        """Scale along v: equal to px_per_tile unless fx and fy differ (non-square pixels)."""
-        if self.fx is not None and self.fy is not None:
-            return self.px_per_tile * self.fy / self.fx
-        return self.px_per_tile
-
-    @property
-    def is_pinhole_affine(self) -> bool:
-        """True when pixel → robot is affine (no lens distortion): the fast paths use it."""
-        return self.dist is None or not any(self.dist)
-
-    # ----------------------------------------------------------------------------------------------
-    def _dist5(self) -> tuple[float, float, float, float, float]:
-        d = tuple(self.dist or ()) + (0.0,) * 5
-        return d[0], d[1], d[2], d[3], d[4]
-
-    def distort_px(self, u_ideal: np.ndarray, v_ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ideal pinhole pixel → distorted (recorded) pixel, OpenCV's forward model (closed form)."""
-        u_ideal = np.asarray(u_ideal, dtype=np.float64)
-        v_ideal = np.asarray(v_ideal, dtype=np.float64)
-        if self.is_pinhole_affine:
-            return u_ideal, v_ideal
-        k1, k2, p1, p2, k3 = self._dist5()
-        (fx, fy), (cx, cy) = self.focal_px, self.centre_px
-        x = (u_ideal - cx) / fx
-        y = (v_ideal - cy) / fy
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return cx + fx * xd, cy + fy * yd
-
-    def undistort_px(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted (recorded) pixel → ideal pinhole pixel (OpenCV's iterative inverse)."""
-        u = np.asarray(u, dtype=np.float64)
-        v = np.asarray(v, dtype=np.float64)
-        if self.is_pinhole_affine:
-            return u, v
-        k1, k2, p1, p2, k3 = self._dist5()
-        (fx, fy), (cx, cy) = self.focal_px, self.centre_px
-        xd = (u - cx) / fx
-        yd = (v - cy) / fy
-        x, y = xd.copy(), yd.copy()
-        # Fixed-point iteration (what OpenCV's undistortPoints does), run to convergence.
-        for _ in range(60):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            x_new = (xd - dx) / radial
-            y_new = (yd - dy) / radial
-            done = max(
-                float(np.max(np.abs(x_new - x), initial=0.0)), float(np.max(np.abs(y_new - y), initial=0.0))
-            )
-            x, y = x_new, y_new
-            if done < 1e-12:
-                break
-        return cx + fx * x, cy + fy * y
-
-    def ideal_px_to_camera(self, u_ideal: np.ndarray, v_ideal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ideal pixel → camera-frame floor point c (tile units): c1 forward (image up), c2 left."""
-        cx, cy = self.centre_px
-        return (cy - np.asarray(v_ideal)) / self.px_per_tile_v, (cx - np.asarray(u_ideal)) / self.px_per_tile
-
-    def camera_to_robot(self, c1: np.ndarray, c2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Camera-frame floor point → robot frame R: a = mount_offset + Rot(mount_yaw)·c."""
-        cs, sn = math.cos(self.mount_yaw_rad), math.sin(self.mount_yaw_rad)
-        o1, o2 = self.mount_offset_tiles
-        return o1 + cs * np.asarray(c1) - sn * np.asarray(c2), o2 + sn * np.asarray(c1) + cs * np.asarray(c2)
-
-    def pixel_to_robot(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Recorded pixel (u right, v down) → the point a of R it sees, in tile units."""
-        ui, vi = self.undistort_px(u, v)
-        return self.camera_to_robot(*self.ideal_px_to_camera(ui, vi))
-
-    def camera_affine(self) -> np.ndarray:
-        """2×3 matrix C with c = C·(u', v', 1): the ideal-pixel → camera-frame map (tile units)."""
-        cx, cy = self.centre_px
-        s, sv = self.px_per_tile, self.px_per_tile_v
-        return np.array([[0.0, -1.0 / sv, cy / sv], [-1.0 / s, 0.0, cx / s]])
 
 
 # ==================================================================================================
@@ -193,7 +55,7 @@ class Observation:
 
     y: Vec3
     bound: Vec3
-    quality: dict[str, float]
+    quality: dict[str, float | bool | str]
 
 
 def component_errors(y_est: Vec3, y_true: Vec3) -> Vec3:
@@ -277,6 +139,19 @@ _MAX_BOUND_DEG = 2.0  # with the heading K of 12 (×1.25 shadowed): what 1° was
 # A heading correction beyond this triggers a second fold at the corrected orientation (the fold
 # smears lines by correction × block length); beyond it again, the frame is unreadable.
 _MAX_HEADING_STEP_RAD = math.radians(0.6)
+# The fold's scale may stray this far (relative) from camera.px_per_tile; beyond it the frame is
+# folded at the limit (a real camera is never that far off: the frame is then flagged anyway).
+_MAX_FOLD_SCALE_DEV = 0.25
+# A scale error beyond this (relative) triggers a second fold at the measured scale: the fold
+# smears a line by the error × a fold band's length, which the phase fit then sees as bias.
+_MAX_FOLD_SCALE_ERROR = 0.004
+_DEFAULT_SCALE_TOL = 0.05  # camera.scale_tol's default
+# Mismatch tests (TileObserver._mismatch): standard errors of the measured scale beyond the
+# tolerance, and the robust residual scales (plus a pixel floor) beyond what the line tolerance
+# allows a grout line's residual.
+_SCALE_K = 8.0
+_LINE_K = 8.0
+_LINE_FLOOR_PX = 0.5
 # Blocks (of ~_BANDS²) with a complete fold below which the frame is unreadable: per line family
 # (each family's own intercept and scale), and in all (the 7-parameter fit and its robust scale).
 # A shadow edge along one family's lines masks a band 1–2 tiles wide that can leave that family
@@ -303,16 +178,39 @@ class TileObserver:
 
     METHODS = ("primary", "hough")
 
-    def __init__(self, camera: CameraModel, method: str = "primary", *, bound_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        camera: CameraModel,
+        method: str = "primary",
+        *,
+        bound_scale: float = 1.0,
+        line_tol_tiles: float = 0.0,
+        scale_tol: float = _DEFAULT_SCALE_TOL,
+    ) -> None:
+        """`line_tol_tiles`: how far a grout line may lie off the lattice, in tiles of the shortest
+        period the model allows (tiles.line_tol_m / (tiles.size_m − tiles.size_tol_m)); it widens
+        every bound and sets how far the lines may stray from the fitted lattice before a frame is
+        a mismatch. `scale_tol`: the relative uncertainty of camera.px_per_tile (camera.scale_tol);
+        a frame measuring its scale outside it is a mismatch."""
         if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be a CameraModel, got {type(camera).__name__}")
         if method not in self.METHODS:
             raise ValueError(f"unknown method {method!r}; choose one of {', '.join(self.METHODS)}")
+        if not (math.isfinite(line_tol_tiles) and 0.0 <= line_tol_tiles < 0.25):
+            raise ValueError(f"line_tol_tiles must be in [0, 0.25), got {line_tol_tiles}")
+        if not (math.isfinite(scale_tol) and 0.0 <= scale_tol < _MAX_FOLD_SCALE_DEV):
+            raise ValueError(f"scale_tol must be in [0, {_MAX_FOLD_SCALE_DEV}), got {scale_tol}")
         self.camera = camera
         self.method = method
         if method == "primary":
             kernels.warm_up()
         self.bound_scale = float(bound_scale)
+        self.line_tol_tiles = float(line_tol_tiles)
+        self.scale_tol = float(scale_tol)
+        # The scale the fold resamples at, relative to camera.px_per_tile: the last frame's
+        # measurement (a camera's height changes slowly), so a camera a few % off its configured
+        # scale folds at its own period and needs no second fold.
+        self._fold_ratio = 1.0
         s = camera.px_per_tile
         self._step = max(1, int(s // _MIN_WORK_PERIOD_PX))
         self._period = max(8, int(round(s / self._step)))
@@ -336,7 +234,9 @@ class TileObserver:
         """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read."""
         img = _check_image(gray, self.camera)
         if self.method == "hough":
-            return _hough_observe(self, img)
+            from tileloc.reference_vision import hough_observe  # the baseline, beside the others
+
+            return hough_observe(self, img)
         return self._observe_primary(img)
 
     def _working(self, img: np.ndarray) -> np.ndarray:
@@ -351,7 +251,7 @@ class TileObserver:
             work = cv2.remap(work, *self._undistort_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return work
 
-    def _to_robot(self, y_cam: Vec3, b_cam: Vec3, quality: dict[str, float]) -> Observation:
+    def _to_robot(self, y_cam: Vec3, b_cam: Vec3, quality: dict[str, float | bool | str]) -> Observation:
         """Camera-frame parameters → robot frame (mount yaw ψ, offset o), then canonical.
 
         w = Y + Rot(Y3)·c and a = o + Rot(ψ)·c give y3 = Y3 − ψ, (y1, y2) = (Y1, Y2) − Rot(y3)·o;
@@ -389,19 +289,25 @@ class TileObserver:
             return None
         coherence = math.hypot(re4, im4) / e4
         theta0 = 0.25 * math.atan2(im4, re4)
-        obs = self._fold_and_fit(jf, theta0, coherence, spread, shaded)
-        if obs is None or abs(obs[1]) <= _MAX_HEADING_STEP_RAD:
-            return None if obs is None else obs[0]
-        # The first orientation was off by more than the fold tolerates well: fold again there.
-        obs = self._fold_and_fit(jf, theta0 + obs[1], coherence, spread, shaded)
-        if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
+        ratio = self._fold_ratio
+        obs = self._fold_and_fit(jf, theta0, ratio, coherence, spread, shaded)
+        if obs is None:
             return None
+        if abs(obs[1]) > _MAX_HEADING_STEP_RAD or abs(obs[2] / ratio - 1.0) > _MAX_FOLD_SCALE_ERROR:
+            # The first orientation or scale was off by more than the fold tolerates well (it
+            # smears the lines by the error × a block's length): fold again at the measured ones.
+            ratio = _clamp_ratio(obs[2])
+            obs = self._fold_and_fit(jf, theta0 + obs[1], ratio, coherence, spread, shaded)
+            if obs is None or abs(obs[1]) > _MAX_HEADING_STEP_RAD:
+                return None
+        self._fold_ratio = _clamp_ratio(obs[2])
         return obs[0]
 
     def _fold_and_fit(
-        self, jf: np.ndarray, theta0: float, coherence: float, spread: float, shaded: float
-    ) -> tuple[Observation, float] | None:
-        """Steps 2–4 at orientation theta0: the observation and the heading correction it made.
+        self, jf: np.ndarray, theta0: float, ratio: float, coherence: float, spread: float, shaded: float
+    ) -> tuple[Observation, float, float] | None:
+        """Steps 2–4 at orientation theta0 and scale ratio × px_per_tile: the observation, the
+        heading correction it made and the scale it measured (relative to px_per_tile).
 
         `shaded`: the fraction of the frame dropped along shadow edges (it widens the bound).
         """
@@ -410,8 +316,8 @@ class TileObserver:
         p = self._period
         ct, st = math.cos(theta0), math.sin(theta0)
         cam = self.camera
-        k_u = cam.px_per_tile / (p * self._step)
-        k_v = cam.px_per_tile_v / (p * self._step)
+        k_u = ratio * cam.px_per_tile / (p * self._step)
+        k_v = ratio * cam.px_per_tile_v / (p * self._step)
         hj, wj = jf.shape
         wr = int(math.ceil((abs(ct) * wj + abs(st) * hj) / k_u)) | 1
         hr = int(math.ceil((abs(st) * wj + abs(ct) * hj) / k_v)) | 1
@@ -440,7 +346,62 @@ class TileObserver:
             rot, rc, cc, p, lay.row_fold1, lay.row_phase1, lay.row_tan2, lay.col_tan1, lay.col_fold2,
             lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
         )  # fmt: skip
-        return self._fit(fam1, fam2, theta0, coherence, spread, shaded)
+        res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        if res is None:
+            return None
+        reason = str(res[0].quality.get("mismatch_reason", ""))
+        if "lattice" in reason or "scales" in reason or _line_widths_differ(fam1, fam2):
+            res = self._refit_mid_tile(rot, res, theta0, ratio, coherence, spread, shaded)
+        return res[0], res[1], res[2]
+
+    def _refit_mid_tile(
+        self,
+        rot: np.ndarray,
+        first: tuple[Observation, float, float, tuple[float, float]],
+        theta0: float,
+        ratio: float,
+        coherence: float,
+        spread: float,
+        shaded: float,
+    ) -> tuple[Observation, float, float, tuple[float, float]]:
+        """The frame folded again with each fold band holding one whole period from mid-tile to
+        mid-tile (at the first fit's phases), and fitted again there.
+
+        A fold band whose edge cuts a grout line sees one edge of it and the other of its
+        neighbour: where neighbouring lines differ in width (major lines, a laid floor's varying
+        grout) that shifts the band's phase by a fraction of the difference, a bias the fit's
+        residuals hardly show, and to the lattice tests a line offset (or a tilt of its family's
+        scale) that is not there. Bands that never cut a line measure the lines where they are.
+        Done when the first fit flagged the frame or its fold bands' amplitudes say the lines
+        differ in width. Without a fit there (too few whole bands), the first fit stands, less
+        the lattice flags it alone raised.
+        """
+        p = self._period
+        hr, wr = rot.shape
+        phases = first[3]
+        o1 = int(round(p * (0.5 - phases[0]))) % p
+        o2 = int(round(p * (0.5 - phases[1]))) % p
+        lines = _line_layout(hr, wr, p, o1, o2)
+        fam1, fam2 = kernels.fold_families(
+            rot, (hr - 1) // 2, (wr - 1) // 2, p, lines.row_fold1, lines.row_phase1, lines.row_tan2,
+            lines.col_tan1, lines.col_fold2, lines.col_phase2, lines.nf1, lines.nt1, lines.nf2, lines.nt2,
+            lines.same,
+        )  # fmt: skip
+        res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        if res is not None and abs(res[0].y[2] - first[0].y[2]) < QUARTER_PI:
+            # Each fit's bound holds unless its own defect strikes (a cut band for the first; too few
+            # whole bands for this one, whose residuals then say little): the truth lies within
+            # max(b, |Δy| + b_first) of this fit's y when either bound holds.
+            y, b, yf, bf = res[0].y, res[0].bound, first[0].y, first[0].bound
+            dy = (wrap_half(y[0] - yf[0]), wrap_half(y[1] - yf[1]), wrap_pi(y[2] - yf[2]))
+            bound = tuple(max(b[i], abs(dy[i]) + bf[i]) for i in range(3))
+            res[0].quality["bound_px"] = max(bound[0], bound[1]) * self.camera.px_per_tile
+            return Observation(y=y, bound=bound, quality=res[0].quality), res[1], res[2], res[3]  # type: ignore[arg-type]
+        quality = first[0].quality
+        if quality["mismatch"] and "scale" not in str(quality["mismatch_reason"]).split("+"):
+            quality["mismatch"] = False
+            quality.pop("mismatch_reason", None)
+        return first
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
         """The log image of the working frame, NaN along a sharp change of illumination.
@@ -547,10 +508,11 @@ class TileObserver:
         fam1: np.ndarray,
         fam2: np.ndarray,
         theta0: float,
+        ratio: float,
         coherence: float,
         spread: float,
         shaded: float,
-    ) -> tuple[Observation, float] | None:
+    ) -> tuple[Observation, float, float, tuple[float, float]] | None:
         """Weighted robust LS of the local phases of both families (tile units; q_n, q_t moments in tiles):
 
             family 1: Y1_b = Y1 + α1·E[q1] − δ·E[q2] − g1·E[q1²] − g2·E[q1·q2]
@@ -560,17 +522,34 @@ class TileObserver:
         feature at q by q·(g·q)); block means of q and q² rather than block centres, so the
         intercepts are the phases at the principal point itself. `fam1`, `fam2`: the families'
         blocks as vision_kernels.fold_families returns them; the fit is vision_kernels.robust_fit.
+
+        Scale cancels from y1, y2 (a phase is a pixel offset over the period measured in the same
+        frame): α measures the frame's own period, the true scale being ratio·px_per_tile/(1 + α).
+        The configured scale is a prior for the fold and a check (`_mismatch`).
         """
         fit = kernels.robust_fit(
-            fam1.reshape(8, -1), fam2.reshape(8, -1), float(self._period), _MIN_BLOCKS, _MIN_BLOCKS_TOTAL
+            fam1.reshape(8, -1),
+            fam2.reshape(8, -1),
+            float(self._period),
+            _MIN_BLOCKS,
+            _MIN_BLOCKS_TOTAL,
+            fam1.shape[2],
+            fam2.shape[2],
         )
         if fit[0] != 0:
             return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
-        sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:])
+        sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:9])
+        a1, a2, sa1, sa2, g1, g2, g3, line_res, _, band_noise, ga1, ga2 = (float(v) for v in fit[9:21])
+        # One scale for both families (square pixels; px_per_tile_v carries any anisotropy), their
+        # inverse-variance mean.
+        wa1, wa2 = 1.0 / max(sa1 * sa1, 1e-18), 1.0 / max(sa2 * sa2, 1e-18)
+        alpha = (wa1 * a1 + wa2 * a2) / (wa1 + wa2)
+        se_alpha = 1.0 / math.sqrt(wa1 + wa2)
+        measured = ratio / (1.0 + alpha)
         y1 = wrap_half(sol0)
         y2 = wrap_half(sol2)
         y3 = theta0 + delta  # rad: δ' was fitted per tile of q, i.e. δ itself
-        quality = {
+        quality: dict[str, float | bool | str] = {
             "coherence": coherence,
             "shaded_fraction": shaded,
             "contrast": spread,
@@ -580,18 +559,68 @@ class TileObserver:
             "se2_tiles": se2,
             "se3_rad": se3,
             "heading_correction_rad": delta,
+            "scale_px_per_tile": measured * self.camera.px_per_tile,
+            "scale_ratio": measured,
+            "scale_se": se_alpha * measured,
+            "line_residual_tiles": line_res,
+            "line_gain": max(g1, g2),
+            # The two families' scales: one camera sees both, so they differ only by noise and line
+            # offsets (a line off the lattice in a view of two or three is a scale change to its
+            # family's fit, and no residual shows it).
+            "scale_split": a1 - a2,
+            "scale_split_allowed": self.line_tol_tiles * (ga1 + ga2)
+            + _SCALE_K * math.sqrt(sa1 * sa1 + sa2 * sa2),
         }
-        bound = self._bound((se1, se2, se3), quality)
+        bound = self._bound((se1, se2, se3), (g1, g2, g3), measured, quality)
         if bound is None:
             return None
-        return self._to_robot((y1, y2, y3), bound, quality), delta
+        self._mismatch(quality, band_noise)
+        return self._to_robot((y1, y2, y3), bound, quality), delta, measured, (sol0, sol2)
 
-    def _bound(self, se: Vec3, quality: dict[str, float]) -> Vec3 | None:
-        """Half-widths: K standard errors of the fit plus a floor for the model error.
+    def _mismatch(self, quality: dict[str, float | bool | str], residual: float) -> None:
+        """Flag the frame (quality["mismatch"]) when its scale or its lines are not the model's.
+
+        Scale: the measured scale is outside px_per_tile·(1 ± scale_tol) by more than
+        _SCALE_K of its standard errors. Scales: the two line families measure scales further
+        apart than line offsets within ε (through the fit's gains) and _SCALE_K standard errors
+        allow. Lattice: a grout line (a fold band's median residual)
+        lies farther from the fitted lattice than a floor within the line tolerance allows,
+        ε·(1 + G) (its own offset and the fit's response to the others'), by more than noise
+        (_LINE_K × the blocks' spread within their bands, plus _LINE_FLOOR_PX). Only what is certainly
+        outside is flagged: the localizer drops a flagged frame as an outlier.
+        """
+        s0 = self.camera.px_per_tile
+        ratio = float(quality["scale_ratio"])
+        excess = abs(ratio - 1.0) - self.scale_tol - _SCALE_K * float(quality["scale_se"])
+        eps = self.line_tol_tiles
+        allowed = eps * (1.0 + float(quality["line_gain"])) + _LINE_K * residual + _LINE_FLOOR_PX / (ratio * s0)
+        reasons = []
+        if excess > 0.0:
+            reasons.append("scale")
+        # A dropped shadow-edge band cuts grout lines as a fold band's edge does (_refit_mid_tile),
+        # and no refold undoes it: the line tests then have no evidence they can trust.
+        unmasked = float(quality.get("shaded_fraction", 0.0)) == 0.0
+        if unmasked and float(quality["line_residual_tiles"]) > allowed:
+            reasons.append("lattice")
+        if unmasked and abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
+            reasons.append("scales")
+        quality["line_allowed_tiles"] = allowed
+        quality["mismatch"] = bool(reasons)
+        if reasons:
+            quality["mismatch_reason"] = "+".join(reasons)
+
+    def _bound(
+        self, se: Vec3, gains: Vec3, ratio: float, quality: dict[str, float | bool | str]
+    ) -> Vec3 | None:
+        """Half-widths: K standard errors of the fit plus a floor for the model error, plus the
+        line tolerance ε through the fit's worst-case gains G (vision_kernels.robust_fit): block
+        phases each off by up to ε move y1 by up to G1·ε (G ≥ 1; exactly 1 when the whole
+        floor is shifted, more when neighbouring lines stray in opposite senses), the heading by
+        up to G3·ε. `ratio`: the measured scale over px_per_tile (the pixel floor's tiles).
 
         The standard errors come from the fit's own residuals (robust scale), so they grow with
         noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
-        frames of the robustness set (render.sample_case, seeds 10 and 11): no violations at
+        frames of the robustness set (robustness.sample_case, seeds 10 and 11): no violations at
         K = 8 with floors of 0.2 px and 0.03°, 2 at K = 6 (0.04 %). What the fit cannot see
         (strong vignetting, tilt beyond the perspective model) is what the floor and K cover.
         Recalibrated with the sim's cameras (sim/scenarios seed, default at 120 and 160 px per
@@ -600,17 +629,44 @@ class TileObserver:
         0.9 of K = 8 (a shadow from above or below), hence the heading K and floor and the
         factor for shadowed frames (worst ratios then ~0.6 and ~0.75).
         """
-        shade = _BOUND_SHADED_FACTOR if quality.get("shaded_fraction", 0.0) > 0.0 else 1.0
+        shade = _BOUND_SHADED_FACTOR if float(quality.get("shaded_fraction", 0.0)) > 0.0 else 1.0
         k = _BOUND_K * self.bound_scale * shade
-        floor_pos = _BOUND_FLOOR_PX / self.camera.px_per_tile * self.bound_scale
+        floor_pos = _BOUND_FLOOR_PX / (ratio * self.camera.px_per_tile) * self.bound_scale
         b1 = k * se[0] + floor_pos
         b2 = k * se[1] + floor_pos
         k3 = _BOUND_K_HEADING * self.bound_scale * shade
         b3 = k3 * se[2] + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
-        quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
+        eps = self.line_tol_tiles
+        b1, b2, b3 = b1 + gains[0] * eps, b2 + gains[1] * eps, b3 + gains[2] * eps
+        quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         return (b1, b2, b3)
+
+
+# Fold bands whose mean block amplitudes differ by this factor hold lines of different widths
+# (a major line's fundamental is weaker or stronger than a minor one's): refit at mid-tile bands.
+_WIDTH_AMPLITUDE_RATIO = 1.3
+
+
+def _line_widths_differ(fam1: np.ndarray, fam2: np.ndarray) -> bool:
+    """Whether any family's fold bands hold lines of visibly different widths (amplitudes)."""
+    for fam in (fam1, fam2):
+        # (fold bands, tangent bands), 0 where the block is incomplete; the amplitude per pixel
+        # (the kernel's is × √pixels, the weight it gets).
+        amp = fam[1] / np.sqrt(np.maximum(fam[2], 1.0))
+        n = (amp > 0).sum(axis=1)
+        full = n >= 2
+        if full.sum() < 2:
+            continue
+        mean = amp.sum(axis=1)[full] / n[full]
+        if mean.max() > _WIDTH_AMPLITUDE_RATIO * mean.min():
+            return True
+    return False
+
+
+def _clamp_ratio(ratio: float) -> float:
+    return min(max(ratio, 1.0 - _MAX_FOLD_SCALE_DEV), 1.0 + _MAX_FOLD_SCALE_DEV)
 
 
 def _family_edges(fold_extent: int, tan_extent: int, p: int) -> tuple[np.ndarray, np.ndarray]:
@@ -679,97 +735,28 @@ def _fold_layout(hr: int, wr: int, p: int) -> _FoldLayout:
     return lay
 
 
+@lru_cache(maxsize=256)
+def _line_layout(hr: int, wr: int, p: int, o1: int, o2: int) -> _FoldLayout:
+    """_fold_layout's with fold bands of exactly one period starting o1 rows (family 1) and o2 columns
+    (family 2) past the principal point, modulo P; the partial bands at the ends are incomplete
+    folds, which the fit ignores."""
+    base = _fold_layout(hr, wr, p)
+    rc, cc = (hr - 1) // 2, (wr - 1) // 2
+    b1 = (np.arange(hr) - rc - o1) // p
+    b2 = (np.arange(wr) - cc - o2) // p
+    b1 -= b1.min()
+    b2 -= b2.min()
+    b1.flags.writeable = False
+    b2.flags.writeable = False
+    return replace(
+        base, row_fold1=b1, col_fold2=b2, nf1=int(b1.max()) + 1, nf2=int(b2.max()) + 1, same=False
+    )
+
+
 def _band_of(edges: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """The band (between consecutive `edges`) each index lies in, as int64."""
     band = np.searchsorted(edges, idx, side="right") - 1
     return np.clip(band, 0, edges.size - 2).astype(np.int64)
-
-
-def _wrap_half_arr(v: np.ndarray) -> np.ndarray:
-    return (v + 0.5) % 1.0 - 0.5
-
-
-# ==================================================================================================
-# The baseline: the original pipeline with its defects fixed
-# ==================================================================================================
-_HOUGH_K = 8.0  # bound = K · standard error of the circular means + floor (as the primary)
-_HOUGH_FLOOR_PX = 0.5
-_HOUGH_FLOOR_DEG = 0.1
-
-
-def _hough_observe(observer: TileObserver, img: np.ndarray) -> Observation | None:
-    """Grey → Laplacian → Canny → close + dilate → HoughLinesP → 4α orientation → bags → offsets.
-
-    Fixes over the seed report: offsets are signed (side of the principal point along the line
-    family's normal) and averaged as phases on the circle (a median of fractional offsets near 0
-    and 1 gives ½); both Canny edges of a grout line enter the circular mean, which is their centre.
-    """
-    cam = observer.camera
-    s = cam.px_per_tile
-    blur = cv2.GaussianBlur(img, (5, 5), 0)
-    lap = cv2.convertScaleAbs(cv2.Laplacian(blur, cv2.CV_16S, ksize=3))
-    edges = cv2.Canny(lap, 40, 120)
-    kernel = np.ones((3, 3), np.uint8)
-    edges = cv2.dilate(cv2.morphologyEx(edges, cv2.MORPH_CLOSE, kernel), kernel)
-    lines = cv2.HoughLinesP(edges, 1, math.pi / 180, threshold=80, minLineLength=int(0.5 * s), maxLineGap=6)
-    if lines is None or len(lines) < 4:
-        return None
-    seg = np.asarray(lines).reshape(-1, 4).astype(np.float64)
-    # Endpoints into the camera frame (tile units): lens and intrinsics handled exactly.
-    u = np.concatenate([seg[:, 0], seg[:, 2]])
-    v = np.concatenate([seg[:, 1], seg[:, 3]])
-    c1, c2 = cam.ideal_px_to_camera(*cam.undistort_px(u, v))
-    n = seg.shape[0]
-    d1 = c1[n:] - c1[:n]
-    d2 = c2[n:] - c2[:n]
-    length = np.hypot(d1, d2)
-    # A line of family 1 runs along Rot(−Y3)·(0, 1) in the camera frame (it keeps w1 constant):
-    # its direction angle atan2(d2, d1) ≡ π/2 − Y3 (mod π/2). Orientation: circular mean of 4α.
-    alpha = np.arctan2(d2, d1)
-    z = np.sum(length * np.exp(4j * alpha))
-    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
-    dev = np.angle(np.exp(4j * (alpha - (math.pi / 2 - y3)))) / 4.0
-    keep = np.abs(dev) < math.radians(4.0)  # orientation filtering, as the report
-    if keep.sum() < 4:
-        return None
-    z = np.sum(length[keep] * np.exp(4j * alpha[keep]))
-    y3 = wrap_pi(math.pi / 2 - 0.25 * math.atan2(z.imag, z.real))
-    ct, st = math.cos(y3), math.sin(y3)
-    mid1 = 0.5 * (c1[:n] + c1[n:])
-    mid2 = 0.5 * (c2[:n] + c2[n:])
-    r1 = ct * mid1 - st * mid2  # (Rot(Y3)·c)_1: w1 = Y1 + r1
-    r2 = st * mid1 + ct * mid2
-    # Bags: family 1 lines have constant r1 (direction along r2), family 2 the converse.
-    along2 = np.abs(st * d1 + ct * d2) > np.abs(ct * d1 - st * d2)
-    fam1 = keep & along2
-    fam2 = keep & ~along2
-    if fam1.sum() < 2 or fam2.sum() < 2:
-        return None
-    y1, se1 = _circular_offset(-r1[fam1], length[fam1])
-    y2, se2 = _circular_offset(-r2[fam2], length[fam2])
-    se3 = float(np.sqrt(np.sum(length[keep] * dev[keep] ** 2) / np.sum(length[keep])) / math.sqrt(keep.sum()))
-    floor = _HOUGH_FLOOR_PX / s
-    bound = (_HOUGH_K * se1 + floor, _HOUGH_K * se2 + floor, _HOUGH_K * se3 + math.radians(_HOUGH_FLOOR_DEG))
-    quality = {
-        "lines": float(n),
-        "lines_used": float(keep.sum()),
-        "se1_tiles": se1,
-        "se2_tiles": se2,
-        "se3_rad": se3,
-        "bound_px": max(bound[0], bound[1]) * s,
-    }
-    if max(bound[0], bound[1]) > _MAX_BOUND_TILES * 2 or bound[2] > math.radians(_MAX_BOUND_DEG * 2):
-        return None
-    return observer._to_robot((y1, y2, y3), bound, quality)
-
-
-def _circular_offset(offsets_tiles: np.ndarray, weights: np.ndarray) -> tuple[float, float]:
-    """Weighted circular mean of offsets (period 1 tile) and its standard error (tiles)."""
-    z = np.sum(weights * np.exp(2j * np.pi * offsets_tiles)) / np.sum(weights)
-    mean = math.atan2(z.imag, z.real) / (2 * math.pi)
-    resid = _wrap_half_arr(offsets_tiles - mean)
-    sd = math.sqrt(float(np.sum(weights * resid**2) / np.sum(weights)))
-    return wrap_half(mean), sd / math.sqrt(len(offsets_tiles))
 
 
 # ==================================================================================================
