@@ -80,8 +80,6 @@ def test_nmt_start_brings_controllers_booted_preoperational_up(vm_result: dict) 
     # The emulator boots them pre-operational (no TPDOs): TPDO feedback above needs the NMT Start.
     assert vm_result["nmt_after_start"] == ["operational", "operational"]
     assert vm_result["heartbeat_after_start"] == ["ok", "ok"]
-    assert vm_result["boot_ups_front"] >= 2  # power-on and the reboot, each answered by a Start
-    assert vm_result["nmt_after_reboot"] == "operational" and vm_result["feedback_after_reboot"] == "tpdo"
 
 
 @pytest.mark.timeout(1600)

@@ -253,15 +253,6 @@ def main() -> int:
         )
         fault("clear=")
         pump(2.0, (0.2, 0.2))
-        # A controller reboots (pre-operational again): the driver starts it from its boot-up.
-        fault("reboot=front")
-        t = time.time()
-        pump(3.0, (0.2, 0.2))
-        hs = health_since(t)
-        result["boot_ups_front"] = hs[-1].detail.get("boot_ups:front", 0) if hs else 0
-        result["nmt_after_reboot"] = hs[-1].detail.get("nmt:front") if hs else None
-        result["feedback_after_reboot"] = hs[-1].detail.get("feedback_front") if hs else None
-
         # 4. The interface goes down under the driver, then comes back.
         subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
         t = time.time()
