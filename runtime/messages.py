@@ -141,12 +141,48 @@ class Estop(Message, kw_only=True):
 
 
 class Observation(Message, kw_only=True):
-    """state/observation: tile parameters y (canonical, tile units/rad) from one camera frame."""
+    """state/observation: tile parameters y (canonical, tile units/rad) from one camera frame.
+
+    `mismatch`: the vision found the frame outside the model's tolerances (its bound is not
+    promised; the localizer takes it as an outlier), `mismatch_reason` says which test ("scale",
+    "lattice", "scales", "+"-joined) and `quality` carries the figures (scale_ratio,
+    line_residual_tiles, line_allowed_tiles, scale_split, ...). Both default, so payloads
+    written before they existed still decode (as unflagged frames).
+    """
 
     image_stamp_ns: NonNegInt
     y: tuple[float, float, float]
     bound: tuple[float, float, float]
     quality: dict[str, float] = {}
+    mismatch: bool = False
+    mismatch_reason: Annotated[str, msgspec.Meta(max_length=200)] = ""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # Written while the flag rode in quality as 1.0/0.0: lift it into its field.
+        legacy = self.quality.pop("mismatch", None)
+        if legacy is not None:
+            self.mismatch = self.mismatch or bool(legacy)
+
+    @classmethod
+    def of(cls, stamp_ns: int, image_stamp_ns: int, obs: Any) -> Observation:
+        """The wire message of a `tileloc.vision.Observation`: its numbers in `quality`, its flag
+        and reason as fields (a dict of floats cannot hold them, and the flag must reach whoever
+        listens: a flagged frame's bound is not promised)."""
+        q = obs.quality
+        return cls(
+            stamp_ns=stamp_ns,
+            image_stamp_ns=image_stamp_ns,
+            y=tuple(float(v) for v in obs.y),  # type: ignore[arg-type]
+            bound=tuple(float(v) for v in obs.bound),  # type: ignore[arg-type]
+            quality={
+                k: float(v)
+                for k, v in q.items()
+                if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            },
+            mismatch=bool(q.get("mismatch", False)),
+            mismatch_reason=str(q.get("mismatch_reason", ""))[:200],
+        )
 
 
 class Hypothesis(msgspec.Struct, forbid_unknown_fields=True):
@@ -168,6 +204,13 @@ class Estimate(Message, kw_only=True):
     # latency figure, without the hop to whoever receives it.
     published_ns: NonNegInt = 0
     counters: dict[str, int] = {}
+    # The tile period interval [L] (m) the boxes were computed with (tile set × [L]: the width
+    # grows with the distance from the floor's origin); (0, 0) from an older localizer.
+    period_m: tuple[float, float] = (0.0, 0.0)
+    # Fraction of the recent frames the vision flagged as outside the model's tolerances.
+    model_mismatch: float = 0.0
+    # Compass bias estimated against the vision's heading (rad), when there is one.
+    compass_bias_rad: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -286,15 +329,25 @@ def decode(payload: bytes | bytearray | memoryview, msg_type: type) -> Any:
         raise DecodeError(f"{msg_type.__name__}: {exc}") from None
 
 
-def _decode_image(payload: bytes | bytearray | memoryview) -> Image:
-    view = memoryview(payload)
+def _image_header(view: memoryview) -> tuple[ImageHeader, int]:
     if len(view) < _LEN.size:
         raise DecodeError(f"image payload of {len(view)} bytes has no header")
     (n,) = _LEN.unpack_from(view)
     if n > 4096 or _LEN.size + n > len(view):
         raise DecodeError(f"image header length {n} does not fit a payload of {len(view)} bytes")
-    header = decode(view[_LEN.size : _LEN.size + n], ImageHeader)
-    pixels = view[_LEN.size + n :]
+    return decode(view[_LEN.size : _LEN.size + n], ImageHeader), _LEN.size + n
+
+
+def decode_image_header(payload: bytes | bytearray | memoryview) -> ImageHeader:
+    """An image payload's header alone (stamp, size), the pixels not decoded: for tools that only
+    time frames. The payload may be cut after the header."""
+    return _image_header(memoryview(payload))[0]
+
+
+def _decode_image(payload: bytes | bytearray | memoryview) -> Image:
+    view = memoryview(payload)
+    header, start = _image_header(view)
+    pixels = view[start:]
     expected = header.width * header.height
     if len(pixels) != expected:
         raise DecodeError(
