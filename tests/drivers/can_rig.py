@@ -26,7 +26,13 @@ class Rig:
     def __init__(self, overrides: list[str] | None = None, interface: str = "virtual") -> None:
         self.channel = unique_channel()
         self.config = load_config(
-            overrides=[f"can.channel={self.channel}", f"can.interface={interface}", *(overrides or [])]
+            # compass.bound_rad pinned: the driver tests check the SBG accuracy against the floor it sets
+            overrides=[
+                f"can.channel={self.channel}",
+                f"can.interface={interface}",
+                "compass.bound_rad=0.02",
+                *(overrides or []),
+            ]
         )
         self.profile = load_profile(self.config)
         self.t_ns = 1_000 * MS
