@@ -16,6 +16,7 @@ import queue
 import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
@@ -37,6 +38,10 @@ OVERRIDES = [
     "can.rate_hz=25", "can.poll_hz=100", "odometry.rate_hz=10", "compass.rate_hz=10",
 ]  # fmt: skip
 PY = sys.executable
+# The heartbeat consumer's timeout is 3 periods (300 ms) on the robot; the emulated CPUs stall a
+# process for longer than that now and then, which would read as a lost controller and stop the
+# robot. The guest gives it 10 periods: the same NMT/heartbeat logic, with room for TCG.
+HEARTBEAT_MISSES = 10
 NICE = 10
 T0 = time.time()
 
@@ -94,7 +99,26 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def guest_profile() -> str:
+    """The packaged CAN profile with the guest's heartbeat timeout (DBC and EDS by absolute path)."""
+    from tileloc.drivers.can_profile import PACKAGED_PROFILE
+
+    lines = []
+    for line in PACKAGED_PROFILE.read_text().splitlines():
+        if line.strip().startswith("heartbeat_misses:"):
+            line = f"  heartbeat_misses: {HEARTBEAT_MISSES}"
+        elif line.startswith(("dbc:", "eds:")):
+            name, file = line.split("#")[0].split(":")
+            line = f"{name}: {PACKAGED_PROFILE.parent / file.strip()}"
+        lines.append(line)
+    path = os.path.join(tempfile.mkdtemp(prefix="vcan-"), "profile.yaml")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path
+
+
 def main() -> int:
+    OVERRIDES.append(f"can.profile={guest_profile()}")
     config = load_config(overrides=OVERRIDES)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cli = [PY, "-m", "tileloc.runtime.cli"]
@@ -109,7 +133,7 @@ def main() -> int:
     # moves a measurement: the sniffer reads kernel stamps, the deadman counts from the stamp.
     procs["emulator"] = subprocess.Popen(
         [PY, "-m", "tileloc.sim.can_emulator", "--interface", "socketcan", "--channel", "vcan0",
-         "--control-stdin", *sets],
+         "--control-stdin", "--boot-preoperational", *sets],
         env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(NICE),
     )  # fmt: skip
     procs["can"] = subprocess.Popen([*cli, "run", "can", *sets], env=env)
@@ -162,6 +186,11 @@ def main() -> int:
         result["startup_s"] = round(time.time() - t_boot, 1)
         log(f"driver up after {result['startup_s']} s")
         pump(1.0)
+        # 0. The controllers booted pre-operational: the driver's NMT Start brought them up.
+        last_h = health_since(0)[-1]
+        result["nmt_after_start"] = [last_h.detail.get(f"nmt:{c}") for c in ("front", "back")]
+        result["heartbeat_after_start"] = [last_h.detail.get(f"heartbeat:{c}") for c in ("front", "back")]
+        log(f"NMT after start: {result['nmt_after_start']}")
 
         # 1. Drive: commands on the bus, speeds and compass back.
         t = time.time()
@@ -200,10 +229,17 @@ def main() -> int:
         log(f"driver ticks late by up to {result['tick_late_ms']} ms while driving")
 
         # 3. A silent controller, then error frames and corrupted payloads, from the emulator.
+        # The back controller's heartbeat stops: the driver holds the front one at 0 too.
         fault("silent=back")
         t = time.time()
         pump(8.0, (0.2, 0.2))
         result["silent_health"] = [(h.status, h.detail.get("back_silent")) for h in health_since(t)]
+        result["silent_heartbeat"] = [h.detail.get("heartbeat:back") for h in health_since(t)]
+        # Kernel stamps: past the consumer's timeout (HEARTBEAT_MISSES x 100 ms) and a slow guest's margin.
+        front = [c for c in sniffer.motor_commands(t + HEARTBEAT_MISSES * 0.1 + 1.0) if c[1] == 1]
+        result["silent_front_commands"] = len(front)
+        result["silent_front_nonzero"] = len([c for c in front if c[3] != 0])
+        log(f"heartbeat lost: {result['silent_front_nonzero']} non-zero of {len(front)} front commands")
         fault("silent=")
         fault("error_frame_hz=20")
         fault("corrupt_fraction=0.2")
@@ -217,7 +253,6 @@ def main() -> int:
         )
         fault("clear=")
         pump(2.0, (0.2, 0.2))
-
         # 4. The interface goes down under the driver, then comes back.
         subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
         t = time.time()
@@ -240,6 +275,13 @@ def main() -> int:
         t = time.time()
         procs["can"].terminate()
         result["can_exit"] = procs["can"].wait(20)
+        procs["emulator"].terminate()
+        try:
+            out, _ = procs["emulator"].communicate(timeout=20)
+            exits = [json.loads(ln) for ln in out.splitlines() if '"exit"' in ln]
+            result["emulator_exit"] = exits[-1] if exits else None
+        except (subprocess.TimeoutExpired, ValueError):
+            result["emulator_exit"] = None
         time.sleep(0.3)
         result["stop_zeros"] = len([c for c in sniffer.motor_commands(t) if c[3] == 0])
     finally:
