@@ -139,6 +139,25 @@ def test_a_lost_heartbeat_stops_both_sides_until_it_is_back(bench: Bench) -> Non
     assert bench.detail("heartbeat:front") == "ok" and bench.motors()[("back", "left")] > 0
 
 
+def test_after_an_outage_of_every_device_heartbeats_bring_health_and_driving_back(bench: Bench) -> None:
+    # What a link outage looks like from the driver: nothing heard for seconds, from anyone.
+    bench.cmd = (0.3, 0.3)
+    bench.ls.run_for(1.0)
+    assert bench.status() == "ok"
+    bench.emu.faults.silent = {"front", "back", "compass"}
+    bench.ls.run_for(6.0)
+    assert bench.detail("heartbeat:front") == "lost" and bench.detail("heartbeat:back") == "lost"
+    assert all(v == 0 for v in bench.motors().values())
+    bench.emu.faults.silent = set()
+    t = bench.ls.now_ns
+    bench.ls.run_for(2.0)
+    assert bench.detail("heartbeat:front") == "ok" and bench.detail("heartbeat:back") == "ok"
+    assert bench.status() == "ok" and bench.detail("limit") == 1.0
+    assert all(v != 0 for v in bench.motors().values())  # the right channels are mirrored
+    odo = bench.published("sensors/odometry", t + NS)
+    assert odo and odo[-1].v_left_m_s == pytest.approx(0.3, abs=0.03)
+
+
 def test_a_controller_never_heard_counts_as_lost(tmp_path) -> None:
     b = Bench()
     try:

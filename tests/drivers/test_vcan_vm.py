@@ -36,7 +36,7 @@ def _missing() -> str | None:
 
 
 @pytest.fixture(scope="module")
-def vm_result() -> dict:
+def vm_result(tmp_path_factory: pytest.TempPathFactory) -> dict:
     why = _missing()
     if why:
         pytest.skip(why)
@@ -51,7 +51,10 @@ def vm_result() -> dict:
     took = time.monotonic() - t0
     out = proc.stdout + proc.stderr
     lines = [ln for ln in out.splitlines() if ln.startswith("VCAN-RESULT ")]
+    log = tmp_path_factory.mktemp("vcan") / "vm.log"
+    log.write_text(out)  # the guest's whole story: the driver's and the emulator's logs too
     print(out[-6000:])
+    print(f"vcan VM test: the guest's whole output is in {log}")
     print(f"vcan VM test: {took:.0f} s in all (boot + scenario)")
     assert lines, f"the guest printed no result (exit {proc.returncode}); output tail:\n{out[-4000:]}"
     result = json.loads(lines[-1].removeprefix("VCAN-RESULT "))

@@ -38,10 +38,13 @@ OVERRIDES = [
     "can.rate_hz=25", "can.poll_hz=100", "odometry.rate_hz=10", "compass.rate_hz=10",
 ]  # fmt: skip
 PY = sys.executable
-# The heartbeat consumer's timeout is 3 periods (300 ms) on the robot; the emulated CPUs stall a
-# process for longer than that now and then, which would read as a lost controller and stop the
-# robot. The guest gives it 10 periods: the same NMT/heartbeat logic, with room for TCG.
-HEARTBEAT_MISSES = 10
+# The device watch's timeouts are a few periods on the robot: the heartbeat consumer's 3 periods
+# (300 ms), a controller's 300 ms without an answer (`silent_s`). The emulated CPUs stall a process
+# for longer than that now and then, which reads as a lost or silent controller: the robot stops
+# and health says degraded. The guest gives both ten times the room (the VM is ~10x slower): the
+# same NMT/heartbeat logic, and a lost heartbeat still stops both sides.
+GUEST_PROFILE = {"heartbeat_misses": 10, "silent_s": 3.0}
+HEARTBEAT_MISSES = GUEST_PROFILE["heartbeat_misses"]
 NICE = 10
 T0 = time.time()
 
@@ -100,13 +103,14 @@ def cpu_s(pid: int) -> float:
 
 
 def guest_profile() -> str:
-    """The packaged CAN profile with the guest's heartbeat timeout (DBC and EDS by absolute path)."""
+    """The packaged CAN profile with the guest's device-watch timeouts (DBC and EDS by absolute path)."""
     from tileloc.drivers.can_profile import PACKAGED_PROFILE
 
     lines = []
     for line in PACKAGED_PROFILE.read_text().splitlines():
-        if line.strip().startswith("heartbeat_misses:"):
-            line = f"  heartbeat_misses: {HEARTBEAT_MISSES}"
+        name = line.strip().split(":")[0]
+        if line.startswith("  ") and name in GUEST_PROFILE:
+            line = f"  {name}: {GUEST_PROFILE[name]}"
         elif line.startswith(("dbc:", "eds:")):
             name, file = line.split("#")[0].split(":")
             line = f"{name}: {PACKAGED_PROFILE.parent / file.strip()}"
@@ -176,6 +180,12 @@ def main() -> int:
     def health_since(t: float) -> list[Health]:
         return [m for ts, p, m in seen if p == "health/can" and ts >= t]
 
+    def watch(h: Health) -> list[Any]:
+        """What decides a health status beyond the bus: heartbeats, silence, the compass, the limit."""
+        keys = ("heartbeat:front", "heartbeat:back", "front_silent", "back_silent", "compass_age_s",
+                "limit_reason", "tick_late_ms")  # fmt: skip
+        return [h.status, *(h.detail.get(k) for k in keys)]
+
     def since(path: str, t: float) -> list[Any]:
         return [m for ts, p, m in seen if p == path and ts >= t]
 
@@ -185,8 +195,21 @@ def main() -> int:
             pump(0.5)
         result["startup_s"] = round(time.time() - t_boot, 1)
         log(f"driver up after {result['startup_s']} s")
+        # 0. The controllers booted pre-operational: the driver's NMT Start brings them up. The
+        # emulator may boot after the driver's first health (python starts slowly here): wait for
+        # both heartbeats, then give the Start a few heartbeats' time to show in health.
+        t_wait = time.time()
+        while time.time() - t_wait < 60 and not all(
+            health_since(0)[-1].detail.get(f"heartbeat:{c}") == "ok" for c in ("front", "back")
+        ):
+            pump(0.5)
+        result["emulator_up_s"] = round(time.time() - t_wait, 1)
+        t_wait = time.time()
+        while time.time() - t_wait < 10 and not all(
+            health_since(0)[-1].detail.get(f"nmt:{c}") == "operational" for c in ("front", "back")
+        ):
+            pump(0.5)
         pump(1.0)
-        # 0. The controllers booted pre-operational: the driver's NMT Start brought them up.
         last_h = health_since(0)[-1]
         result["nmt_after_start"] = [last_h.detail.get(f"nmt:{c}") for c in ("front", "back")]
         result["heartbeat_after_start"] = [last_h.detail.get(f"heartbeat:{c}") for c in ("front", "back")]
@@ -204,6 +227,7 @@ def main() -> int:
         result["odometry_last"] = [odo[-1].v_left_m_s, odo[-1].v_right_m_s] if odo else None
         result["compass_n"] = len(since("sensors/compass", t))
         drive_health = health_since(t)
+        result["drive_detail"] = [watch(h) for h in drive_health]
         result["feedback"] = (
             [drive_health[-1].detail.get(f"feedback_{c}") for c in ("front", "back")]
             if drive_health
@@ -262,6 +286,7 @@ def main() -> int:
         t = time.time()
         pump(20.0, (0.2, 0.2))
         result["after_up_health"] = [h.status for h in health_since(t)]
+        result["after_up_detail"] = [watch(h) for h in health_since(t)]
         result["after_up_odometry_n"] = len(since("sensors/odometry", t + 10.0))
         result["can_alive"] = procs["can"].poll() is None
 
