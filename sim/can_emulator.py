@@ -58,6 +58,11 @@ from tileloc.units import NS
 __all__ = ["CommandRecord", "Faults", "SaturnCanEmulator", "Wheels", "parse_fault"]
 
 CAN_ERR_BUSERROR = 0x80
+# Frames handled per poll before the periodic ones (heartbeats, TPDOs, compass) go out: a real
+# device sends those on its own timer whatever it is asked. An emulator behind a backlog of
+# requests (a starved CPU) would otherwise answer old requests first and fall silent for seconds,
+# and the driver, rightly, declare its controllers lost. The rest wait in the socket for the next poll.
+MAX_FRAMES_PER_POLL = 50
 CAN_ERR_BUSOFF = 0x40
 
 
@@ -152,7 +157,7 @@ class SaturnCanEmulator:
         f.reboot = set()
         self.roboteq.overtemp, self.roboteq.overcurrent = f.overtemp, f.overcurrent
         self.sbg.heading_valid = not f.sbg_invalid
-        for _ in range(10_000):
+        for _ in range(MAX_FRAMES_PER_POLL):
             try:
                 msg = self.bus.recv(timeout=0)
             except (can.CanError, OSError):

@@ -39,13 +39,17 @@ OVERRIDES = [
 ]  # fmt: skip
 PY = sys.executable
 # The device watch's timeouts are a few periods on the robot: the heartbeat consumer's 3 periods
-# (300 ms), a controller's 300 ms without an answer (`silent_s`). The emulated CPUs stall a process
-# for longer than that now and then, which reads as a lost or silent controller: the robot stops
-# and health says degraded. The guest gives both ten times the room (the VM is ~10x slower): the
-# same NMT/heartbeat logic, and a lost heartbeat still stops both sides.
-GUEST_PROFILE = {"heartbeat_misses": 10, "silent_s": 3.0}
+# (300 ms), a controller's 300 ms without an answer (`silent_s`), an SDO answer within 50 ms. The
+# emulated CPUs stall a process for longer than that now and then, which reads as a lost or silent
+# controller (the robot stops, health says degraded) or a lost answer. The guest gives them ten to
+# twenty times the room (the VM is 10-20x slower): the same NMT/heartbeat logic, and a lost
+# heartbeat still stops both sides.
+GUEST_PROFILE = {"heartbeat_misses": 20, "silent_s": 3.0, "sdo_timeout_s": 0.5}
 HEARTBEAT_MISSES = GUEST_PROFILE["heartbeat_misses"]
 NICE = 10
+# The emulator less so: niced like this script it got a tenth of a CPU against the driver, fell
+# seconds behind, and its heartbeats read as lost controllers (the driver stopping, correctly).
+EMULATOR_NICE = 5
 T0 = time.time()
 
 
@@ -138,7 +142,7 @@ def main() -> int:
     procs["emulator"] = subprocess.Popen(
         [PY, "-m", "tileloc.sim.can_emulator", "--interface", "socketcan", "--channel", "vcan0",
          "--control-stdin", "--boot-preoperational", *sets],
-        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(NICE),
+        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, preexec_fn=lambda: os.nice(EMULATOR_NICE),
     )  # fmt: skip
     procs["can"] = subprocess.Popen([*cli, "run", "can", *sets], env=env)
     os.nice(NICE)
@@ -197,10 +201,10 @@ def main() -> int:
         log(f"driver up after {result['startup_s']} s")
         # 0. The controllers booted pre-operational: the driver's NMT Start brings them up. The
         # emulator may boot after the driver's first health (python starts slowly here): wait for
-        # both heartbeats, then give the Start a few heartbeats' time to show in health.
+        # a heartbeat from each, then give the Start a few heartbeats' time to show in health.
         t_wait = time.time()
         while time.time() - t_wait < 60 and not all(
-            health_since(0)[-1].detail.get(f"heartbeat:{c}") == "ok" for c in ("front", "back")
+            health_since(0)[-1].detail.get(f"nmt:{c}", "unknown") != "unknown" for c in ("front", "back")
         ):
             pump(0.5)
         result["emulator_up_s"] = round(time.time() - t_wait, 1)
