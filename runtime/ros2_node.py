@@ -50,10 +50,10 @@ def twist_to_wheels(
 class Ros2Link:
     """The node's own Zenoh session for the ROS keys (they are outside tileloc/<robot>/**)."""
 
-    def __init__(self, config: Config, on_twist: Any) -> None:
+    def __init__(self, config: Config, on_twist: Any, wait_s: float = 0.0) -> None:
         from tileloc.runtime.zenoh_session import open_session
 
-        self.session = open_session(config.zenoh, wait_s=10.0)
+        self.session = open_session(config.zenoh, wait_s=wait_s)
         self._publishers: dict[str, Any] = {}
         self._sub = None
         if config.ros2.cmd_vel:
@@ -100,10 +100,29 @@ class Ros2Node(Node):
         self._twist_rx_ns = 0
         self._timeout_ns = int(self.cfg.cmd_vel_timeout_s * NS)
         self._stopped = True
+        self._link_retry_ns: int | None = None
+
+    # Without a router (not up yet, restarting, or a host with no Zenoh at all, as the lockstep
+    # sim is) the node keeps running: its health says "no-link" and it retries, never blocking
+    # the handlers (which forward nothing until the link is up).
+    LINK_RETRY_S = 2.0
 
     def start(self) -> None:
-        self.link = Ros2Link(self.config, self.on_twist_payload)
         self.ctx.set_detail("pose_topic", self.conv.pose_topic)
+        self._open_link()
+
+    def _open_link(self) -> None:
+        try:
+            self.link = Ros2Link(self.config, self.on_twist_payload)
+        except ConnectionError as exc:
+            self.link = None
+            self._link_retry_ns = self.ctx.now_ns() + int(self.LINK_RETRY_S * NS)
+            self.ctx.count("link_failures")
+            self.ctx.set_detail("link", str(exc))
+            self.ctx.set_status("no-link")
+            return
+        self._link_retry_ns = None
+        self.ctx.set_detail("link", "up")
         self.ctx.set_status("no-cmd_vel" if self.cfg.cmd_vel else "ok")
 
     def stop(self) -> None:
@@ -154,6 +173,8 @@ class Ros2Node(Node):
             self.ctx.count("cmd_vel")
 
     def tick(self) -> None:
+        if self.link is None and self._link_retry_ns is not None and self.ctx.now_ns() >= self._link_retry_ns:
+            self._open_link()
         if not self.cfg.cmd_vel:
             return
         now = self.ctx.now_ns()
@@ -163,7 +184,7 @@ class Ros2Node(Node):
             if not self._stopped:
                 self.ctx.count("deadman_stops")
             self._stopped = True
-            self.ctx.set_status("no-cmd_vel")
+            self.ctx.set_status("no-cmd_vel" if self.link is not None else "no-link")
             self._wheels(0.0, 0.0)
             return
         self._stopped = False

@@ -1,4 +1,4 @@
-"""World faults: the floor or the camera outside the model's stated tolerances (issue 19).
+"""World faults: the floor or the camera outside the model's stated tolerances.
 
 Inside its tolerances (tiles.size_tol_m, tiles.line_tol_m, camera.scale_tol, camera.latency_*) the
 world may differ from the model and the set stays guaranteed (the `realistic` scenario). These

@@ -1,6 +1,6 @@
 # Every imperfection of a real floor and a real camera at once, each inside the model's default
 # tolerances (tiles.size_tol_m 0.1 mm, tiles.line_tol_m 0.3 mm, camera.scale_tol 5 %,
-# camera.latency_s 10 ± 3 ms, compass.bound_rad 0.35): the set must stay guaranteed (issue 19).
+# camera.latency_s 10 ± 3 ms, compass.bound_rad 0.35): the set must stay guaranteed.
 # What the world IS lives under world.*; what the robot believes stays at the defaults.
 world:
   tiles:

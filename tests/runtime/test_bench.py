@@ -21,7 +21,8 @@ def test_bench_sim_applies_set_overrides_and_reports_every_run(tileloc_cmd: list
     )
     assert out.returncode == 0, out.stderr
     figures = json.loads(out.stdout)
-    assert figures["full"]["frames"] == 10 and figures["sim_only"]["frames"] == 10
+    # 10 exposures in 1 s at 10 fps; the last one's frame is still in flight (camera.latency_s).
+    assert figures["full"]["frames"] == 9 and figures["sim_only"]["frames"] == 9
     factors = figures["full"]["real_time_factor_runs"]
     assert (
         figures["runs"] == 2 and len(factors) == 2 and len(figures["sim_only"]["real_time_factor_runs"]) == 2
@@ -29,7 +30,7 @@ def test_bench_sim_applies_set_overrides_and_reports_every_run(tileloc_cmd: list
     assert figures["real_time_factor"] in factors
     assert figures["real_time_factor_range"] == [min(factors), max(factors)]
     # The recorded run, side by side with the unrecorded one of each repeat.
-    assert figures["recorded"]["frames"] == 10 and figures["recorded"]["file_mb"] > 0
+    assert figures["recorded"]["frames"] == 9 and figures["recorded"]["file_mb"] > 0
     ratios = figures["record_ratio_runs"]
     assert len(ratios) == 2 and min(ratios) <= figures["record_ratio"] <= max(ratios)
     assert figures["record_options"]["image_every"] >= 0 and figures["record_cpu_ratio"] > 0

@@ -183,7 +183,7 @@ def test_frame_timing_splits_latency_into_arrival_and_handling() -> None:
     assert timing.published(12345, 0) is None  # never arrived: nothing to say
 
 
-# -- the world is not the model (issue 19) -----------------------------------------------------------
+# -- the world is not the model -----------------------------------------------------------
 class WorldPlant(CirclePlant):
     """CirclePlant on a world that differs from the config: its own tile period, frames exposed
     `lag_ticks` ticks (20 ms each) before their stamp, and a compass bias."""

@@ -55,7 +55,8 @@ def test_acceptance_four_seeds_on_a_local_cluster(tmp_path: Path) -> None:
     for r in runs:
         assert r["status"] == "ok" and r["scenario"] == "default"
         assert r["enclosure_rate"] == 1.0
-        assert r["frames"] == 600 and r["sim_s"] == 20.0  # 20 s at 30 fps
+        # 20 s at 30 fps: 600 exposures, the last one's frame still in flight (camera.latency_s).
+        assert r["frames"] == 599 and r["sim_s"] == 20.0
         assert r["command"].startswith("tileloc sim --fast --scenario default --seed ")
     # The table streamed the same rows (in completion order).
     lines = [json.loads(line) for line in table.read_text().splitlines()]

@@ -1,4 +1,4 @@
-"""The simulated world apart from the robot's model (issue 19): world.* mirrors tiles.*/camera.*,
+"""The simulated world apart from the robot's model: world.* mirrors tiles.*/camera.*,
 late frames stamped at delivery, a drifting camera scale, and the check that says when the world
 steps outside the model's tolerances."""
 

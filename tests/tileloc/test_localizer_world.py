@@ -1,4 +1,4 @@
-"""The localizer when the world is not the model (issue 19): a floor whose period is known only to an
+"""The localizer when the world is not the model: a floor whose period is known only to an
 interval, grout lines off the lattice, late frames, frames the vision flags, a compass off by more
 than its bound. Synthetic data: the truth is the world's, in metres, and the views are what a camera
 on that floor would see (tile units of the world's own period)."""
