@@ -63,13 +63,14 @@ def test_acceptance_four_seeds_on_a_local_cluster(tmp_path: Path) -> None:
     assert sorted(r["seed"] for r in lines) == [0, 1, 2, 3]
     agg = out["aggregate"]
     enc = agg["enclosure"]
-    assert enc["frames"] == 2400 and enc["violations"] == 0 and enc["enclosure_rate"] == 1.0
-    assert enc["violation_rate_upper_95"] == pytest.approx(1 - 0.05 ** (1 / 2400))
+    frames = 4 * 599  # every run's frames, summed
+    assert enc["frames"] == frames and enc["violations"] == 0 and enc["enclosure_rate"] == 1.0
+    assert enc["violation_rate_upper_95"] == pytest.approx(1 - 0.05 ** (1 / frames))
     assert enc["run_violation_probability_upper_95"] == pytest.approx(1 - 0.05 ** (1 / 4))
     assert agg["ok"] == 4 and agg["failed"] == 0 and agg["workers"] >= 1
-    assert 1.0 < agg["width_mm"]["p50"] < 20.0 and agg["width_mm"]["frames"] == 2400
+    assert 1.0 < agg["width_mm"]["p50"] < 20.0 and agg["width_mm"]["frames"] == frames
     assert agg["error_mm"]["p95"] < agg["width_mm"]["p95"]
-    assert sum(b["frames"] for b in agg["width_by_distance"]) == 2400
+    assert sum(b["frames"] for b in agg["width_by_distance"]) == frames
     assert len(agg["worst_runs"]) == 4
     page = report.read_text()
     assert page.count("<svg") == 4 and "tileloc sim --fast --scenario default --seed 3" in page
