@@ -72,7 +72,6 @@ BACKOFF_MAX_S = 5.0
 ERRORS_BEFORE_REOPEN = 5  # consecutive send/receive failures before the bus is closed and reopened
 BUS_ERROR_HOLD_S = 1.0  # health says "bus-error" this long after the last error
 MAX_FRAMES_PER_TICK = 1000  # bound one tick's work under a flood
-COMPASS_STALE_S = 0.5
 CAN_ERR_BUSOFF = 0x40  # Linux can/error.h error class bits (in an error frame's id)
 FORBIDDEN_INTERFACES = {"udp_multicast"}  # its traffic leaves the host: never on a robot
 RX_STAMP_MAX_AGE_S = 1.0  # a receive time older than this at the drain is not believed
@@ -510,11 +509,11 @@ class CanNode(Node):
         last = self.sbg.last_compass_ns
         compass_age = None if last is None else (now - last) / NS
         self.ctx.set_detail("compass_age_s", -1.0 if compass_age is None else round(compass_age, 3))
-        fresh = compass_age is not None and compass_age <= COMPASS_STALE_S
+        fresh = compass_age is not None and compass_age <= self.profile.sbg.missing_s
         self.ctx.set_detail("compass_valid", bool(fresh and valid is not False))
         self.ctx.set_detail("deadman", int(not self._active(now)))
-        compass_missing = (compass_age is None and now - self._started_ns > COMPASS_STALE_S * NS) or (
-            compass_age is not None and compass_age > COMPASS_STALE_S
+        compass_missing = (compass_age is None and now - self._started_ns > self.profile.sbg.missing_s * NS) or (
+            compass_age is not None and compass_age > self.profile.sbg.missing_s
         )
         recent_error = (
             self._last_bus_error_ns is not None and now - self._last_bus_error_ns < BUS_ERROR_HOLD_S * NS

@@ -94,6 +94,8 @@ class SbgProfile:
     accuracy_sigmas: float
     stale_s: float
     status_period_s: float
+    # No compass frame for this long: the compass is reported invalid and health degraded.
+    missing_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -207,6 +209,8 @@ def load_profile_file(path: str) -> CanProfile:
         accuracy_sigmas=_get(tree, "sbg.accuracy_sigmas", p),
         stale_s=_get(tree, "sbg.stale_s", p),
         status_period_s=_get(tree, "sbg.status_period_s", p),
+        # Optional: profiles written before it get the packaged 0.5 s.
+        missing_s=_get(tree, "sbg.missing_s", p) if "missing_s" in (tree.get("sbg") or {}) else 0.5,
     )
     dbc = p.parent / _get(tree, "dbc", p, str)
     eds = p.parent / _get(tree, "eds", p, str)

@@ -61,4 +61,5 @@ sbg:
   rate_sign: -1              # yaw rate from GYRO_Z (body z down)
   accuracy_sigmas: 3.0       # accuracy_rad = max(sigmas * YAW_ACC, compass.bound_rad)
   stale_s: 0.25              # rate/accuracy/status older than this are not used
+  missing_s: 0.5             # no compass frame for this long: compass_valid false, health degraded
   status_period_s: 1.0       # (emulator) how often STATUS_03 is sent

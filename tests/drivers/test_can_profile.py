@@ -41,3 +41,11 @@ def test_bad_tpdo_keys_are_refused_with_the_key_named(tmp_path, keys: dict[str, 
     with pytest.raises(ProfileError, match=r"profile\.yaml: .*") as err:
         load_profile_file(profile_copy(tmp_path, **keys))
     assert says in str(err.value)
+
+
+def test_the_compass_missing_time_comes_from_the_profile_and_defaults_for_older_ones(tmp_path) -> None:
+    assert load_profile_file(profile_copy(tmp_path, missing_s="3.0")).sbg.missing_s == 3.0
+    path = profile_copy(tmp_path)
+    text = "\n".join(line for line in open(path).read().splitlines() if not line.strip().startswith("missing_s:"))
+    (tmp_path / "old.yaml").write_text(text + "\n")
+    assert load_profile_file(str(tmp_path / "old.yaml")).sbg.missing_s == 0.5

@@ -44,7 +44,7 @@ PY = sys.executable
 # controller (the robot stops, health says degraded) or a lost answer. The guest gives them ten to
 # twenty times the room (the VM is 10-20x slower): the same NMT/heartbeat logic, and a lost
 # heartbeat still stops both sides.
-GUEST_PROFILE = {"heartbeat_misses": 20, "silent_s": 3.0, "sdo_timeout_s": 0.5}
+GUEST_PROFILE = {"heartbeat_misses": 20, "silent_s": 3.0, "sdo_timeout_s": 0.5, "missing_s": 3.0}
 HEARTBEAT_MISSES = GUEST_PROFILE["heartbeat_misses"]
 NICE = 10
 # The emulator less so: niced like this script it got a tenth of a CPU against the driver, fell
