@@ -136,3 +136,53 @@ def answer(rig: Rig, frames: list[can.Message], rpm: dict[tuple[int, int], int] 
         elif m.data[0] == 0x40:
             value = (rpm or {}).get((node, sub), 0)
             rig.send(0x580 + node, struct.pack("<BHBi", 0x43, index, sub, value))
+
+
+class EmulatedSaturn:
+    """The real driver and the Saturn emulator in lockstep on one virtual bus, with a 20 Hz
+    command source (`cmd`) and a tap of everything published."""
+
+    def __init__(self, overrides: list[str] | None = None) -> None:
+        from tileloc.runtime.lockstep import Lockstep
+        from tileloc.runtime.messages import WheelCommand
+        from tileloc.sim.can_emulator import SaturnCanEmulator
+
+        self._wheel_command = WheelCommand
+        ch = f"ls-{uuid.uuid4().hex}"
+        self.config = load_config(
+            overrides=[f"can.channel={ch}", "robot.initial_pose=[0, 0, 0]", *(overrides or [])]
+        )
+        self.ls = Lockstep(self.config)
+        self.emu = SaturnCanEmulator(can.Bus(interface="virtual", channel=ch), self.config)
+        self.seen: list[tuple[int, str, object]] = []
+        self.ls.tap(lambda path, msg, payload, enc, t: self.seen.append((t, path, msg)))
+        self.host = self.ls.add(CanNode)
+        self.ls.every(MS, lambda: self.emu.poll(self.ls.now_ns))
+        self.cmd: tuple[float, float] | None = None
+        self.last_cmd_ns: int | None = None
+        self.ls.every(50 * MS, self._command)
+
+    def _command(self) -> None:
+        if self.cmd is not None:
+            self.last_cmd_ns = self.ls.now_ns
+            msg = self._wheel_command(stamp_ns=self.ls.now_ns, left_m_s=self.cmd[0], right_m_s=self.cmd[1])
+            self.ls.inject("cmd/wheels", encode(msg)[0])
+
+    def published(self, path: str, after_ns: int = 0) -> list:
+        return [m for t, p, m in self.seen if p == path and t >= after_ns]
+
+    def last(self, path: str) -> object:
+        return self.published(path)[-1]
+
+    def detail(self, key: str) -> object:
+        return self.host.health().detail.get(key)
+
+    def status(self) -> str:
+        return self.host.health().status
+
+    def motors(self) -> dict[tuple[str, str], int]:
+        return self.emu.motor_commands()
+
+    def close(self) -> None:
+        self.ls.stop()
+        self.emu.bus.shutdown()

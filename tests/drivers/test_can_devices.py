@@ -4,59 +4,17 @@ loss, EMCY, telemetry (sensors/power, health) and the reactions to device faults
 
 from __future__ import annotations
 
-import uuid
-
 import can
 import pytest
-from can_rig import profile_copy
+from can_rig import EmulatedSaturn, profile_copy
 
-from tileloc.drivers.can import CanNode
-from tileloc.runtime.config import load_config
-from tileloc.runtime.lockstep import NS, Lockstep
-from tileloc.runtime.messages import WheelCommand, encode
-from tileloc.sim.can_emulator import SaturnCanEmulator
+from tileloc.runtime.lockstep import NS
 from tileloc.sim.roboteq_device import OPERATIONAL, PRE_OPERATIONAL
 
 MS = 1_000_000
 
 
-class Bench:
-    """The real driver and the emulator on one virtual bus, a 20 Hz command source, a tap."""
-
-    def __init__(self, overrides: list[str] | None = None) -> None:
-        ch = f"dev-{uuid.uuid4().hex}"
-        self.config = load_config(
-            overrides=[f"can.channel={ch}", "robot.initial_pose=[0, 0, 0]", *(overrides or [])]
-        )
-        self.ls = Lockstep(self.config)
-        self.emu = SaturnCanEmulator(can.Bus(interface="virtual", channel=ch), self.config)
-        self.seen: list[tuple[int, str, object]] = []
-        self.ls.tap(lambda path, msg, payload, enc, t: self.seen.append((t, path, msg)))
-        self.host = self.ls.add(CanNode)
-        self.ls.every(MS, lambda: self.emu.poll(self.ls.now_ns))
-        self.cmd: tuple[float, float] | None = None
-        self.ls.every(50 * MS, self._command)
-
-    def _command(self) -> None:
-        if self.cmd is not None:
-            msg = WheelCommand(stamp_ns=self.ls.now_ns, left_m_s=self.cmd[0], right_m_s=self.cmd[1])
-            self.ls.inject("cmd/wheels", encode(msg)[0])
-
-    def published(self, path: str, after_ns: int = 0) -> list:
-        return [m for t, p, m in self.seen if p == path and t >= after_ns]
-
-    def detail(self, key: str) -> object:
-        return self.host.health().detail.get(key)
-
-    def status(self) -> str:
-        return self.host.health().status
-
-    def motors(self) -> dict[tuple[str, str], int]:
-        return self.emu.motor_commands()
-
-    def close(self) -> None:
-        self.ls.stop()
-        self.emu.bus.shutdown()
+Bench = EmulatedSaturn  # the shared rig (can_rig)
 
 
 @pytest.fixture

@@ -9,12 +9,11 @@ import uuid
 
 import can
 import pytest
-from can_rig import profile_copy
+from can_rig import EmulatedSaturn, profile_copy
 
-from tileloc.drivers.can import CanNode
 from tileloc.runtime.config import load_config
-from tileloc.runtime.lockstep import NS, Lockstep
-from tileloc.runtime.messages import Estop, WheelCommand, encode
+from tileloc.runtime.lockstep import NS
+from tileloc.runtime.messages import Estop, encode
 from tileloc.sim.can_emulator import SaturnCanEmulator, parse_fault
 from tileloc.sim.world import World, WorldPlant
 
@@ -219,34 +218,7 @@ def test_parse_fault() -> None:
 
 
 # -- lockstep: the real driver against the emulator ------------------------------------------------
-class Sim:
-    def __init__(self, overrides: list[str] | None = None) -> None:
-        ch = f"ls-{uuid.uuid4().hex}"
-        self.config = load_config(
-            overrides=[f"can.channel={ch}", "robot.initial_pose=[0, 0, 0]", *(overrides or [])]
-        )
-        self.ls = Lockstep(self.config)
-        self.emu = SaturnCanEmulator(can.Bus(interface="virtual", channel=ch), self.config)
-        self.seen: list[tuple[int, str, object]] = []
-        self.ls.tap(lambda path, msg, payload, enc, t: self.seen.append((t, path, msg)))
-        self.host = self.ls.add(CanNode)
-        self.ls.every(MS, lambda: self.emu.poll(self.ls.now_ns))
-        self.cmd: tuple[float, float] | None = None
-        self.last_cmd_ns: int | None = None
-        self.ls.every(50 * MS, self._command)
-
-    def _command(self) -> None:
-        if self.cmd is not None:
-            self.last_cmd_ns = self.ls.now_ns
-            msg = WheelCommand(stamp_ns=self.ls.now_ns, left_m_s=self.cmd[0], right_m_s=self.cmd[1])
-            self.ls.inject("cmd/wheels", encode(msg)[0])
-
-    def last(self, path: str) -> object:
-        return [m for _, p, m in self.seen if p == path][-1]
-
-    def close(self) -> None:
-        self.ls.stop()
-        self.emu.bus.shutdown()
+Sim = EmulatedSaturn  # the shared rig (can_rig)
 
 
 @pytest.fixture
