@@ -192,6 +192,25 @@ def image_message(
     return msg.encode() + _varint((IMAGE_HEADER_FIELD << 3) | 2) + _varint(len(head)) + head
 
 
+class ImageThinning:
+    """Every Nth image per image key (1: all, 0: none): both writers keep the same frames."""
+
+    def __init__(self, every: int) -> None:
+        if every < 0:
+            raise ValueError(f"image_every must be >= 0, got {every}")
+        self.every = every
+        self._seen: dict[str, int] = {}
+        self.skipped = 0
+
+    def keep(self, key: str) -> bool:
+        n = self._seen.get(key, 0)
+        self._seen[key] = n + 1
+        if self.every == 0 or n % self.every:
+            self.skipped += 1
+            return False
+        return True
+
+
 class McapWriter:
     """Write wire payloads to an MCAP file, one channel per key, plus the Foxglove channels.
 
@@ -221,8 +240,7 @@ class McapWriter:
         block: bool = True,
         queue_size: int = 4096,
     ) -> None:
-        if image_every < 0:
-            raise ValueError(f"image_every must be >= 0, got {image_every}")
+        self._thinning = ImageThinning(image_every)
         if image_format not in _IMAGE_CLASSES:
             raise ValueError(f"image_format must be one of {sorted(_IMAGE_CLASSES)}, got {image_format!r}")
         self.path = Path(path)
@@ -242,11 +260,9 @@ class McapWriter:
         self._scene = FoxgloveScene(floor, self.time_offset_ns) if foxglove else None
         self._channels: dict[str, int] = {}
         self._image_keys: set[str] = set()
-        self._image_seen: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._closed = False
         self.written = 0
-        self.skipped_images = 0
         self.dropped = 0
         self.failed = 0
         self._block = block
@@ -327,12 +343,11 @@ class McapWriter:
         return True
 
     def _keep_image(self, key: str) -> bool:
-        n = self._image_seen.get(key, 0)
-        self._image_seen[key] = n + 1
-        if self.image_every == 0 or n % self.image_every:
-            self.skipped_images += 1
-            return False
-        return True
+        return self._thinning.keep(key)
+
+    @property
+    def skipped_images(self) -> int:
+        return self._thinning.skipped
 
     def _drain(self) -> None:
         assert self._queue is not None
@@ -562,8 +577,7 @@ class ProcessWriter:
         import sys
         from multiprocessing.connection import Connection
 
-        if image_every < 0:
-            raise ValueError(f"image_every must be >= 0, got {image_every}")
+        self._thinning = ImageThinning(image_every)
         self.path = Path(path)
         self.image_every = image_every
         kwargs = {**kwargs, "image_every": 1, "background": False}
@@ -582,8 +596,6 @@ class ProcessWriter:
         self._conn.send((str(path), kwargs))
         self._batch: list[tuple[str, bytes, str, int]] = []
         self._batch_bytes = 0
-        self._image_seen: dict[str, int] = {}
-        self.skipped_images = 0
         self.dropped = 0
         self.written = 0
         self.failed = 0
@@ -592,18 +604,18 @@ class ProcessWriter:
     def write(self, key: str, payload: bytes | bytearray | memoryview, encoding: str, log_time_ns: int) -> bool:
         if self._closed:
             raise ValueError(f"ProcessWriter({self.path}) is closed")
-        if encoding == m.IMAGE:
-            n = self._image_seen.get(key, 0)
-            self._image_seen[key] = n + 1
-            if self.image_every == 0 or n % self.image_every:
-                self.skipped_images += 1
-                return False
+        if encoding == m.IMAGE and not self._thinning.keep(key):
+            return False
         data = payload if isinstance(payload, bytes) else bytes(payload)
         self._batch.append((key, data, encoding, int(log_time_ns)))
         self._batch_bytes += len(data)
         if len(self._batch) >= self.BATCH_MESSAGES or self._batch_bytes >= self.BATCH_BYTES:
             self._flush()
         return True
+
+    @property
+    def skipped_images(self) -> int:
+        return self._thinning.skipped
 
     def _flush(self) -> None:
         if self._batch:
