@@ -99,10 +99,10 @@ class SimWatch:
 
     def _truth_at(self, t_ns: int) -> tuple[float, float] | None:
         """(x, y) of the truth at `t_ns`, interpolated between the two samples around it."""
-        truth = list(self._truth)
-        stamps = [t.stamp_ns for t in truth]
-        i = bisect.bisect_left(stamps, t_ns)
-        if i < len(truth) and stamps[i] == t_ns:
+        # Searched in place (once per estimate): no copy of the kept truth per call.
+        truth = self._truth
+        i = bisect.bisect_left(truth, t_ns, key=lambda t: t.stamp_ns)
+        if i < len(truth) and truth[i].stamp_ns == t_ns:
             return truth[i].x_m, truth[i].y_m
         if i == 0 or i == len(truth):
             return None
