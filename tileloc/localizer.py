@@ -152,6 +152,19 @@ def _dt_s(dt_ns: int) -> Interval:
     return _nextafter(v, -_INF) if dt_ns > 0 else 0.0, _nextafter(v, _INF) if dt_ns > 0 else 0.0
 
 
+def _tent_mean(top_p: float, top_n: float, a: float, span_s: float, tau0: float, tau1: float) -> float:
+    """Mean over [tau0, tau1] ⊆ [0, span_s] of min(top_p + a·τ, top_n + a·(span_s − τ)): the
+    highest a quantity can be between two samples bounded above by top_p (at τ = 0) and top_n (at
+    span_s) when it changes by at most a per second."""
+    if tau1 <= tau0:
+        return min(top_p + a * tau0, top_n + a * (span_s - tau0))
+    cross = (top_n - top_p + a * span_s) / (2.0 * a)  # where the two lines meet
+    c = min(max(cross, tau0), tau1)
+    rising = (c - tau0) * (top_p + 0.5 * a * (tau0 + c))
+    falling = (tau1 - c) * (top_n + a * span_s - 0.5 * a * (c + tau1))
+    return (rising + falling) / (tau1 - tau0)
+
+
 class Localizer:
     """The interval localizer (see the module docstring for the API and the guarantees)."""
 
@@ -235,8 +248,8 @@ class Localizer:
         if self._t_ns is None:
             self._t_ns = stamp_ns
         if stamp_ns >= self._t_ns:
-            u1, u2 = self._bracket(sample)
-            self._predict(stamp_ns, u1, u2)
+            u1, u2, mean = self._bracket(sample)
+            self._predict(stamp_ns, u1, u2, mean)
             self._odo = sample
             return InputStatus.APPLIED
         # Older than the state but newer than the last sample: only refresh the input model.
@@ -477,7 +490,7 @@ class Localizer:
         hidden = _stamp(hidden_ns)
         if hidden is None or hidden <= 0:
             return
-        u1, u2 = self._extrapolate(self._t_ns + hidden)
+        u1, u2, _ = self._extrapolate(self._t_ns + hidden)
         dt_hi = _dt_s(hidden)[1]
         s_lo, s_hi = div_posiv(*mul(u1[0], u1[1], 0.0, dt_hi), *self._L)
         w_lo, w_hi = mul(u2[0], u2[1], 0.0, dt_hi)
@@ -620,8 +633,12 @@ class Localizer:
         v, w = p.max_speed_m_s, p.max_turn_rate_rad_s
         return (max(u1[0], -v), min(u1[1], v)), (max(u2[0], -w), min(u2[1], w))
 
-    def _bracket(self, new: tuple[int, float, float, float, float]) -> tuple[Interval, Interval]:
-        """Inputs valid from the state's time to the new sample's stamp."""
+    def _bracket(
+        self, new: tuple[int, float, float, float, float]
+    ) -> tuple[Interval, Interval, Interval | None]:
+        """Inputs valid from the state's time to the new sample's stamp: the pointwise enclosures of
+        speed and turn rate, and the speed's mean over that span (None where only the pointwise one is
+        known, see _predict)."""
         p = self.params
         t_new, v_n, bv_n, w_n, bw_n = new
         prev = self._odo
@@ -630,19 +647,22 @@ class Localizer:
             span_ns = t_new - self._t_ns  # type: ignore[operator]
             if span_ns > p.max_prediction_gap_s * 1e9:
                 self.counters.gaps += 1
-                return self._apriori()
+                return (*self._apriori(), None)
             g = _nextafter(span_ns / 1e9, _INF)
             ev = _nextafter(bv_n + p.max_accel_m_s2 * g, _INF)
             ew = _nextafter(bw_n + p.max_angular_accel_rad_s2 * g, _INF)
-            return self._clip(
-                (_nextafter(v_n - ev, -_INF), _nextafter(v_n + ev, _INF)),
-                (_nextafter(w_n - ew, -_INF), _nextafter(w_n + ew, _INF)),
+            return (
+                *self._clip(
+                    (_nextafter(v_n - ev, -_INF), _nextafter(v_n + ev, _INF)),
+                    (_nextafter(w_n - ew, -_INF), _nextafter(w_n + ew, _INF)),
+                ),
+                None,
             )
         t_p, v_p, bv_p, w_p, bw_p = prev
         span_ns = t_new - t_p
         if span_ns > p.max_prediction_gap_s * 1e9:
             self.counters.gaps += 1
-            return self._apriori()
+            return (*self._apriori(), None)
         half = _nextafter(0.5 * span_ns / 1e9, _INF)
         ea = _nextafter(p.max_accel_m_s2 * half, _INF)
         eb = _nextafter(p.max_angular_accel_rad_s2 * half, _INF)
@@ -654,23 +674,54 @@ class Localizer:
             _nextafter(min(w_p - bw_p, w_n - bw_n) - eb, -_INF),
             _nextafter(max(w_p + bw_p, w_n + bw_n) + eb, _INF),
         )
-        return self._clip(u1, u2)
+        u1, u2 = self._clip(u1, u2)
+        # The speed is within a·|t − t_p| of the first sample's bounds and a·|t_new − t| of the
+        # second's: a tent, whose peak alone is the pointwise bound above. Its mean over the span
+        # is what the displacement needs, about a·span/4 inside the pointwise bound.
+        t_s = self._t_ns
+        assert t_s is not None
+        a = p.max_accel_m_s2
+        mean = None
+        if a > 0.0 and t_p <= t_s < t_new:
+            tau0, tau1, T = (t_s - t_p) / 1e9, span_ns / 1e9, span_ns / 1e9
+            hi = _tent_mean(v_p + bv_p, v_n + bv_n, a, T, tau0, tau1)
+            lo = -_tent_mean(-(v_p - bv_p), -(v_n - bv_n), a, T, tau0, tau1)
+            mean = self._mean_interval(lo, hi, u1)
+        return u1, u2, mean
 
-    def _extrapolate(self, t_ns: int) -> tuple[Interval, Interval]:
-        """Inputs valid from the state's time to t_ns, past the last odometry sample."""
+    def _mean_interval(self, lo: float, hi: float, pointwise: Interval) -> Interval | None:
+        """[lo, hi] widened for rounding, within the pointwise enclosure and the a-priori speed."""
+        margin = 1e-12 * (abs(lo) + abs(hi)) + 1e-15
+        v = self.params.max_speed_m_s
+        lo = max(lo - margin, pointwise[0], -v)
+        hi = min(hi + margin, pointwise[1], v)
+        return (lo, hi) if lo <= hi else None
+
+    def _extrapolate(self, t_ns: int) -> tuple[Interval, Interval, Interval | None]:
+        """Inputs valid from the state's time to t_ns, past the last odometry sample (pointwise,
+        and the speed's mean over the span as _bracket)."""
         p = self.params
         prev = self._odo
         if prev is None or t_ns - prev[0] > p.max_prediction_gap_s * 1e9:
             self.counters.gaps += 1
-            return self._apriori()
+            return (*self._apriori(), None)
         t_p, v_p, bv_p, w_p, bw_p = prev
         g = _nextafter((t_ns - t_p) / 1e9, _INF)
         ev = _nextafter(bv_p + p.max_accel_m_s2 * g, _INF)
         ew = _nextafter(bw_p + p.max_angular_accel_rad_s2 * g, _INF)
-        return self._clip(
+        u1, u2 = self._clip(
             (_nextafter(v_p - ev, -_INF), _nextafter(v_p + ev, _INF)),
             (_nextafter(w_p - ew, -_INF), _nextafter(w_p + ew, _INF)),
         )
+        # |u(t) − v_p| ≤ b + a·(t − t_p) grows linearly: over [t_s, t_ns] its mean is the bound at
+        # the span's middle.
+        t_s = self._t_ns
+        assert t_s is not None
+        mean = None
+        if t_p <= t_s < t_ns:
+            e = bv_p + p.max_accel_m_s2 * 0.5 * ((t_s - t_p) + (t_ns - t_p)) / 1e9
+            mean = self._mean_interval(v_p - e, v_p + e, u1)
+        return u1, u2, mean
 
     def _advance(self, stamp_ns: int) -> InputStatus:
         """Bring the state to stamp_ns for a measurement: APPLIED (predicted), DELAYED or STALE."""
@@ -679,8 +730,8 @@ class Localizer:
             return InputStatus.APPLIED
         if stamp_ns >= self._t_ns:
             if stamp_ns > self._t_ns:
-                u1, u2 = self._extrapolate(stamp_ns)
-                self._predict(stamp_ns, u1, u2)
+                u1, u2, mean = self._extrapolate(stamp_ns)
+                self._predict(stamp_ns, u1, u2, mean)
             return InputStatus.APPLIED
         if self._t_ns - stamp_ns <= self.params.max_latency_s * 1e9:
             self.counters.delayed += 1
@@ -695,7 +746,16 @@ class Localizer:
             return 0.0
         return _nextafter(rate * dt_hi_s / self._L[0], _INF)
 
-    def _predict(self, t1_ns: int, u1: Interval, u2: Interval) -> None:
+    def _predict(self, t1_ns: int, u1: Interval, u2: Interval, mean: Interval | None = None) -> None:
+        """Carry the boxes to t1_ns with the speed u1 and turn rate u2 (pointwise enclosures over
+        the span) and `mean`, an enclosure of the speed's mean over it (or None).
+
+        The mean is used for the displacement of a span taken in one step while the speed keeps
+        one sign: the path length is then exactly the mean times the span, and the position moves
+        by that length times an average of (cos θ, sin θ) over the headings passed, which lies in
+        predict_box's enclosure of them. Over several sub-steps (each with its own headings), or a
+        speed that may reverse, only the pointwise enclosure is a guarantee.
+        """
         t0_ns = self._t_ns
         assert t0_ns is not None
         if t1_ns <= t0_ns:
@@ -705,12 +765,15 @@ class Localizer:
         # Capped: the step encloses for any length, sub-steps only tighten it, and a span of days (a
         # garbage stamp, a restart after a long stop) must not cost millions of them.
         n_sub = min(max(1, math.ceil(total_ns / (p.max_substep_s * 1e9))), MAX_SUBSTEPS)
+        rate = u1
+        if mean is not None and n_sub == 1 and (u1[0] > 0.0 or u1[1] < 0.0):
+            rate = mean
         t = t0_ns
         boxes = self._boxes
         for i in range(n_sub):
             t_next = t0_ns + (total_ns * (i + 1)) // n_sub
             dt = _dt_s(t_next - t)
-            s_lo, s_hi = div_posiv(*mul(u1[0], u1[1], dt[0], dt[1]), *self._L)
+            s_lo, s_hi = div_posiv(*mul(rate[0], rate[1], dt[0], dt[1]), *self._L)
             w_lo, w_hi = mul(u2[0], u2[1], dt[0], dt[1])
             slip = self._slip(dt[1])
             boxes = [predict_box(b, s_lo, s_hi, w_lo, w_hi, slip) for b in boxes]
