@@ -566,6 +566,8 @@ class TileObserver:
             return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
         sol0, sol2, delta, se1, se2, se3, sigma2, w_mean = (float(v) for v in fit[1:9])
         a1, a2, sa1, sa2, g1, g2, g3, line_res, _, band_noise, ga1, ga2 = (float(v) for v in fit[9:21])
+        n_blocks = fam1.shape[1] * fam1.shape[2] + fam2.shape[1] * fam2.shape[2]
+        noise = self._noise_factor(sigma2, float(fit[21]), float(fit[22]), n_blocks)
         # One scale for both families (square pixels; px_per_tile_v carries any anisotropy), their
         # inverse-variance mean.
         wa1, wa2 = 1.0 / max(sa1 * sa1, 1e-18), 1.0 / max(sa2 * sa2, 1e-18)
@@ -597,11 +599,30 @@ class TileObserver:
             "scale_split_allowed": self.line_tol_tiles * (ga1 + ga2)
             + _SCALE_K * math.sqrt(sa1 * sa1 + sa2 * sa2),
         }
-        bound = self._bound((se1, se2, se3), (g1, g2, g3), measured, quality)
+        quality["noise_factor"] = noise
+        bound = self._bound((se1 * noise, se2 * noise, se3 * noise), (g1, g2, g3), measured, quality)
         if bound is None:
             return None
         self._mismatch(quality, band_noise)
         return self._to_robot((y1, y2, y3), bound, quality), delta, measured, (sol0, sol2)
+
+    def _noise_factor(self, sigma2: float, sigma2_band: float, weight_sum: float, n_blocks: int) -> float:
+        """The share of the fit's standard errors that is noise, not line offsets: ≤ 1.
+
+        The standard errors scale with σ², the residuals' mean square, and lines off the lattice
+        put their own share in the residuals, which the bound already covers through G·ε: counted
+        again in K·se, a floor within its tolerance widens the bound twice. Offsets each within ε
+        add at most ε²·Σw / dof to σ² (the fit's residuals are a projection of them). So the noise is
+        taken as the larger of σ² less that, and σ²_band, the spread of the blocks about their own
+        band's mean (a band holds one line each, so a line's offset is not in it), and never above
+        σ²: with no line tolerance, or residuals beyond what it explains, the bound is the fit's.
+        """
+        eps = self.line_tol_tiles
+        if eps <= 0.0 or not sigma2 > 0.0:
+            return 1.0
+        dof = max(n_blocks - 7, 1)
+        noise2 = max(sigma2_band, sigma2 - eps * eps * weight_sum / dof)
+        return math.sqrt(min(max(noise2, 0.0), sigma2) / sigma2)
 
     def _mismatch(self, quality: dict[str, float | bool | str], residual: float) -> None:
         """Flag the frame (quality["mismatch"]) when its scale or its lines are not the model's.

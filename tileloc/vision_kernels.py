@@ -330,7 +330,7 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     return out
 
 
-FIT_SIZE = 21  # robust_fit's output length
+FIT_SIZE = 23  # robust_fit's output length
 
 
 @_kernel
@@ -346,7 +346,8 @@ def robust_fit(
     """Weighted robust least squares of both families' block phases (see TileObserver._fit).
 
     Returns FIT_SIZE values: [status, Y1, Y2, δ, se(Y1), se(Y2), se(δ), σ², Σw/n, α1, α2,
-    se(α1), se(α2), G1, G2, G3, line residual, its band's blocks, within-band noise, Gα1, Gα2]: status 0 is a fit; 1: too few
+    se(α1), se(α2), G1, G2, G3, line residual, its band's blocks, within-band noise, Gα1, Gα2,
+    σ²_band, Σw]: status 0 is a fit; 1: too few
     blocks; 2: no usable weight; 3: singular normal equations. α: the families' scale errors (the
     phase drifts α·q: the true period is P/(1 + α) working pixels). G: the worst-case gains
     Σ_i |∂Y1/∂φ_i|, Σ_i |∂Y2/∂φ_i|, Σ_i |∂δ/∂φ_i| (Gα1, Gα2: of α1, α2) of the linear estimator at the final weights:
@@ -356,7 +357,10 @@ def robust_fit(
     is that line's offset from the fitted lattice, which a stain in one block does not make):
     `nt1`, `nt2` tangent bands a fold band (blocks i·nt .. i·nt + nt − 1 share fold band i).
     Within-band noise: the robust scale (1.4826 × weighted median) of the blocks' residuals about
-    their band's median, which a line offset does not inflate (σ² does).
+    their band's median, which a line offset does not inflate (σ² does). σ²_band: σ²'s counterpart
+    about each band's weighted mean residual (final weights, a band's mean and two of the fit's
+    parameters being the degrees of freedom it takes), and Σw the final weights' sum: with them the
+    caller can tell the noise in σ² from what line offsets within a tolerance put there.
     """
     out = np.zeros(FIT_SIZE)
     k1 = f1.shape[1]
@@ -459,6 +463,9 @@ def robust_fit(
     # Each fitted block's residual about its band's median: noise and texture, not line offsets.
     spread = np.zeros(n)
     spread_w = np.zeros(n)
+    band_ss = 0.0
+    band_used = 0
+    band_n = 0
     for fam in range(2):
         k0 = 0 if fam == 0 else k1
         kf = k1 if fam == 0 else k2
@@ -479,6 +486,21 @@ def robust_fit(
                     wts[m] = base[k0 + i]
                     m += 1
             med = _weighted_median(vals, wts)
+            # The band's weighted mean residual (final weights) and the spread about it.
+            sw = 0.0
+            swr = 0.0
+            for i in range(b0, min(b0 + nt, kf)):
+                if base[k0 + i] > 0:
+                    sw += weights[k0 + i]
+                    swr += weights[k0 + i] * resid[k0 + i]
+            if sw > 0:
+                mean_r = swr / sw
+                for i in range(b0, min(b0 + nt, kf)):
+                    if base[k0 + i] > 0:
+                        dv = resid[k0 + i] - mean_r
+                        band_ss += weights[k0 + i] * dv * dv
+                band_used += m
+                band_n += 1
             for i in range(b0, min(b0 + nt, kf)):
                 if base[k0 + i] > 0:
                     spread[k0 + i] = abs(resid[k0 + i] - med)
@@ -489,6 +511,9 @@ def robust_fit(
     out[16] = worst
     out[17] = worst_n
     out[18] = 1.4826 * _weighted_median(spread, spread_w) if spread_w.sum() > 0 else math.sqrt(sigma2)
+    band_dof = band_used - band_n - 2
+    out[21] = band_ss / band_dof if band_dof > 0 else sigma2
+    out[22] = weights.sum()
     return out
 
 
