@@ -30,7 +30,12 @@ Time and inputs
 Odometry samples bound the inputs over a span: with samples u(t_a), u(t_b) known to ±b and a stated
 acceleration bound a, u(t) ∈ hull(u_a ± b, u_b ± b) ± a·(t_b − t_a)/2 on [t_a, t_b]; past the last
 sample, u(t) ∈ u_a ± b ± a·(t − t_a). Both are intersected with the a-priori bounds (max speed, max
-turn rate), and spans longer than ``max_prediction_gap_s`` use the a-priori bounds alone. The
+turn rate), and spans longer than ``max_prediction_gap_s`` use the a-priori bounds alone. The path
+length of a span only depends on the speed's mean over it, which is tighter: between two samples
+the speed lies under a tent (within a·|t − t_a| of one sample's bound and a·|t_b − t| of the
+other's), whose mean is about a·(t_b − t_a)/4 inside its peak; past the last sample the mean is the
+bound at the span's middle. The mean is used where it alone is a guarantee (one sub-step, a speed
+that keeps its sign: ``Localizer._predict``). The
 unicycle step encloses the discretisation error by construction (see ``contractors.predict_box``);
 spans are split into sub-steps of at most ``max_substep_s`` to keep that enclosure tight (at most
 ``MAX_SUBSTEPS`` of them: longer spans get longer sub-steps, still enclosing).

@@ -682,7 +682,8 @@ class TileObserver:
         (G is the linearised fit's, at its final weights; the Cauchy reweighting, which it leaves
         out, damps blocks moved by more than the robust scale, as offsets near ε are.)
 
-        The standard errors come from the fit's own residuals (robust scale), so they grow with
+        The standard errors come from the fit's own residuals (robust scale), less what line offsets
+        within ε put there (_noise_factor: those are G·ε's), so they grow with
         noise, texture, blur and unmodelled distortion. K and the floors were calibrated on 4800
         frames of the robustness set (robustness.sample_case, seeds 10 and 11): no violations at
         K = 8 with floors of 0.2 px and 0.03°, 2 at K = 6 (0.04 %). What the fit cannot see
