@@ -58,6 +58,9 @@ class TilesConfig(Section):
     # observation's position bound grows by this (through the vision's fit). 0.3 mm: rectified
     # tiles laid with spacers; measure yours (docs/tolerances.md).
     line_tol_m: NonNeg = 0.0003
+    # A survey of this floor (`tileloc survey RUN.mcap -o floor.yaml`): its measured line tolerance
+    # replaces line_tol_m ("" : none).
+    survey: str = ""
     grout_m: NonNeg = 0.004
     grout_dark: bool = True
     texture: Literal["plain", "marble", "speckle"] = "marble"

@@ -31,7 +31,7 @@ from tileloc.localizer import Estimate as CoreEstimate
 from tileloc.localizer import InputStatus, Localizer, metric_interval
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
-from tileloc.runtime.models import camera_model, localizer_params
+from tileloc.runtime.models import camera_model, line_tol_m, localizer_params
 from tileloc.runtime.node import Context, Input, Node
 from tileloc.vision import TileObserver
 
@@ -133,7 +133,7 @@ class LocalizerNode(Node):
         self.observer = TileObserver(
             camera_model(config),
             method=config.camera.vision_method,
-            line_tol_tiles=t.line_tol_m / (t.size_m - t.size_tol_m),
+            line_tol_tiles=line_tol_m(config) / (t.size_m - t.size_tol_m),
             scale_tol=config.camera.scale_tol,
         )
         self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None

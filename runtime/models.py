@@ -7,6 +7,10 @@ the localizer's idea of that camera can never drift apart.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
 from tileloc.camera import CameraModel
 from tileloc.control import ControlParams, Lissajous
 from tileloc.localizer import LocalizerParams
@@ -88,3 +92,64 @@ def lissajous_path(config: Config) -> Lissajous:
     return Lissajous(
         centre_m=c.centre_m, amplitude_m=c.amplitude_m, omega_rad_s=c.omega_rad_s, phase_rad=c.phase_rad
     )
+
+
+# -- the floor survey (`tileloc survey`, tiles.survey) ------------------------------------------
+SURVEY_FORMAT = "tileloc-survey-1"
+SURVEY_AXES = ("x1", "x2")
+
+
+@dataclass(frozen=True)
+class SurveyFile:
+    """A survey as `tiles.survey` loads it: the period it was made against, how far its lines lie
+    off the lattice with their bounds (the line tolerance it gives), and which lines it saw."""
+
+    path: str
+    size_m: float
+    line_tol_m: float
+    lines: tuple[tuple[int, int], tuple[int, int]]  # per axis, first and last surveyed line
+    frames: int
+
+
+def read_survey(path: str | Path) -> SurveyFile:
+    """Load and check a survey file; ConfigError names the file and what is wrong with it."""
+    import yaml
+
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f"tiles.survey: {path}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"tiles.survey: {path}: not YAML ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != SURVEY_FORMAT:
+        raise ConfigError(f"tiles.survey: {path}: not a tileloc survey (no 'format: {SURVEY_FORMAT}')")
+    try:
+        size_m = float(doc["size_m"])
+        tol = float(doc["line_tol_m"])
+        lines = []
+        for name in SURVEY_AXES:
+            ks = [int(k) for k in doc["axes"][name]["lines"]]
+            lines.append((min(ks), max(ks)) if ks else (0, -1))
+        frames = int(doc["frames"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"tiles.survey: {path}: malformed ({exc!r})") from None
+    if not (math.isfinite(tol) and tol >= 0.0 and size_m > 0.0):
+        raise ConfigError(f"tiles.survey: {path}: line_tol_m {tol} or size_m {size_m} is not valid")
+    if all(hi < lo for lo, hi in lines):
+        raise ConfigError(f"tiles.survey: {path}: no line was surveyed")
+    return SurveyFile(str(p), size_m, tol, (lines[0], lines[1]), frames)
+
+
+def line_tol_m(config: Config) -> float:
+    """The line tolerance the robot works with: the survey's measured one when `tiles.survey` names
+    a file (made against the same period), else the configured `tiles.line_tol_m`."""
+    t = config.tiles
+    if not t.survey:
+        return t.line_tol_m
+    s = read_survey(t.survey)
+    if abs(s.size_m - t.size_m) > 1e-9:
+        raise ConfigError(
+            f"tiles.survey: {t.survey} was made for tiles.size_m={s.size_m}, this config has {t.size_m}"
+        )
+    return s.line_tol_m

@@ -17,6 +17,7 @@ from tileloc.runtime.config import Config, world_config
 
 def outside_model(config: Config) -> list[str]:
     """One sentence per tolerance the world breaks (empty: the world is inside the model)."""
+    from tileloc.runtime.models import line_tol_m
     from tileloc.sim.camera import floor_spec  # the floor the sim really lays
 
     notes: list[str] = []
@@ -29,11 +30,11 @@ def outside_model(config: Config) -> list[str]:
             f"beyond tiles.size_tol_m={t.size_tol_m}: the metric set is not guaranteed "
             f"(off by about {dl / t.size_m * 100:.2g} % of the distance from the origin)"
         )
-    line = floor_spec(config).max_line_offset_m()
-    if line > t.line_tol_m:
-        notes.append(
-            f"a grout line lies {line * 1e3:.3g} mm off the lattice, beyond tiles.line_tol_m={t.line_tol_m}"
-        )
+    # A survey measures the lines against the floor's own lattice (tileloc.survey): judge it so.
+    line, tol = floor_spec(config).max_line_offset_m(own_lattice=bool(t.survey)), line_tol_m(config)
+    if line > tol:
+        given = f"the survey {t.survey}'s line tolerance {tol}" if t.survey else f"tiles.line_tol_m={tol}"
+        notes.append(f"a grout line lies {line * 1e3:.3g} mm off the lattice, beyond {given}")
     w = config.world.camera
     lo = 1.0 - w.height_drift
     hi = 1.0 + w.height_drift

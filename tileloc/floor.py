@@ -119,9 +119,17 @@ class FloorSpec:
             widths.append(w)
         return widths[0], widths[1]
 
-    def max_line_offset_m(self) -> float:
-        """How far any line's centre lies off the lattice (metres), texel snapping included."""
-        worst = float(max(np.max(np.abs(o)) for o in self.line_offsets_m()))
+    def max_line_offset_m(self, *, own_lattice: bool = False) -> float:
+        """How far any line's centre lies off the lattice (metres), texel snapping included.
+
+        `own_lattice`: off the floor's own best-fitting lattice instead of the ideal one, as a survey
+        measures them (a shift of the whole floor is a choice of origin no sensor sees). The
+        offsets repeat with the atlas, so that lattice has the same period, shifted by their mean.
+        """
+        offs = self.line_offsets_m()
+        if own_lattice:
+            offs = tuple(o - float(np.mean(o)) for o in offs)
+        worst = float(max(np.max(np.abs(o)) for o in offs))
         # Snapping moves each edge by up to half a texel: the centre by up to half a texel too.
         return worst + 0.5 * self.texel_m
 
