@@ -4,8 +4,10 @@ verify; uninstall removes them again. (--root touches neither users nor systemd 
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,8 +15,10 @@ import pytest
 pytestmark = pytest.mark.processes  # runs install.sh and systemd-analyze
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+# install.sh reads the config with the `tileloc` in PATH: this interpreter's, activated or not.
+ENV = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
 needs = pytest.mark.skipif(
-    shutil.which("tileloc") is None or shutil.which("openssl") is None,
+    shutil.which("tileloc", path=ENV["PATH"]) is None or shutil.which("openssl") is None,
     reason="needs the tileloc command (pip install -e .) and openssl",
 )
 
@@ -39,6 +43,7 @@ def test_install_stages_units_config_and_can_network(tmp_path: Path) -> None:
         capture_output=True,
         text=True,
         timeout=120,
+        env=ENV,
     )
     assert done.returncode == 0, done.stderr
     units = root / "etc/systemd/system"
