@@ -380,8 +380,13 @@ class CanNode(Node):
         rob = self.roboteq
         while rob.rebooted:
             k = rob.rebooted.pop()
-            self.ctx.log.warning(
-                "boot", f"can: controller {k.name} (node {k.node_id}) booted (boot-up message)"
+            # A boot-up before anything else from it is its power-on (the driver started first):
+            # expected. After it had been heard, it is a reset, and its command was lost.
+            log = self.ctx.log.info if k.powered_on else self.ctx.log.warning
+            what = "powered on" if k.powered_on else "reset"
+            log(
+                f"{what}:{k.name}",
+                f"can: controller {k.name} (node {k.node_id}) booted (boot-up message: {what})",
             )
             if self._moving:
                 self._cmd_changed = True  # it lost its command: the current one again, now
@@ -512,9 +517,9 @@ class CanNode(Node):
         fresh = compass_age is not None and compass_age <= self.profile.sbg.missing_s
         self.ctx.set_detail("compass_valid", bool(fresh and valid is not False))
         self.ctx.set_detail("deadman", int(not self._active(now)))
-        compass_missing = (compass_age is None and now - self._started_ns > self.profile.sbg.missing_s * NS) or (
-            compass_age is not None and compass_age > self.profile.sbg.missing_s
-        )
+        compass_missing = (
+            compass_age is None and now - self._started_ns > self.profile.sbg.missing_s * NS
+        ) or (compass_age is not None and compass_age > self.profile.sbg.missing_s)
         recent_error = (
             self._last_bus_error_ns is not None and now - self._last_bus_error_ns < BUS_ERROR_HOLD_S * NS
         )

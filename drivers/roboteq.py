@@ -93,6 +93,8 @@ class Controller:
     nmt: str = "unknown"  # as its last heartbeat said
     heartbeat_ns: int | None = None  # when its last heartbeat arrived
     heartbeat_lost: bool = False
+    # Its last boot-up was the first frame the driver heard from it: a power-on, not a reset.
+    powered_on: bool = False
     nmt_start_ns: int | None = None  # when the driver last sent it an NMT Start
     telemetry: dict[tuple[int, int], tuple[float, int]] = field(default_factory=dict)  # value, at
     telemetry_asked_ns: int | None = None
@@ -408,11 +410,13 @@ class RoboteqClient:
             return
         if k.heartbeat_lost:
             self.ctx.log.warning("heartbeat", f"can: controller {k.name} heartbeat back")
+        first_contact = k.heartbeat_ns is None and k.tpdo_ns is None and k.last_answer_ns is None
         k.heartbeat_ns = now
         k.heartbeat_lost = False
         if state == 0:
             # Boot-up: it (re)started, pre-operational, with no command and no EX latch.
             self.ctx.count(f"boot_ups:{k.name}")
+            k.powered_on = first_contact
             k.nmt = NMT_STATES[127].lower()
             k.speed_rpm.clear()
             k.tpdo_ns = None

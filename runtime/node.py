@@ -117,6 +117,13 @@ class RateLimitedLog:
         self._held: dict[str, int] = {}
 
     def warning(self, key: str, text: str) -> None:
+        self._log(logging.WARNING, key, text)
+
+    def info(self, key: str, text: str) -> None:
+        """What is expected but worth a line at -v (a device's power-on), at the same pace."""
+        self._log(logging.INFO, key, text)
+
+    def _log(self, level: int, key: str, text: str) -> None:
         now = time.monotonic()  # logging pace only: never reaches a node's logic
         last = self._last.get(key)
         if last is not None and now - last < self._period_s:
@@ -124,7 +131,7 @@ class RateLimitedLog:
             return
         held = self._held.pop(key, 0)
         self._last[key] = now
-        self._logger.warning("%s%s", text, f" (+{held} similar suppressed)" if held else "")
+        self._logger.log(level, "%s%s", text, f" (+{held} similar suppressed)" if held else "")
 
 
 def input_spec(spec: str | Input) -> Input:

@@ -4,6 +4,8 @@ loss, EMCY, telemetry (sensors/power, health) and the reactions to device faults
 
 from __future__ import annotations
 
+import logging
+
 import can
 import pytest
 from can_rig import EmulatedSaturn, profile_copy
@@ -40,16 +42,24 @@ def test_controllers_that_boot_preoperational_are_started_and_send_tpdos(tmp_pat
         b.close()
 
 
-def test_a_rebooted_controller_is_started_again(tmp_path) -> None:
+def test_a_rebooted_controller_is_started_again(tmp_path, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="tileloc.can")
     b = Bench([f"can.profile={preop_profile(tmp_path)}"])
     try:
         b.ls.run_for(0.5)
+        # Its power-on is expected: a line at -v, not a warning.
+        boots = [r for r in caplog.records if "booted" in r.getMessage()]
+        assert boots and all(r.levelno == logging.INFO and "powered on" in r.getMessage() for r in boots)
+        caplog.clear()
         b.emu.faults.reboot = {"front"}
         b.ls.run_for(0.05)
         b.ls.run_for(0.5)
         assert b.emu.controllers["front"].nmt == OPERATIONAL
         assert b.detail("boot_ups:front") == 2  # power-on and the reboot
         assert b.detail("feedback_front") == "tpdo"
+        # A reset of a controller that was running is a warning: it lost its command.
+        resets = [r for r in caplog.records if "booted" in r.getMessage()]
+        assert [(r.levelno, "reset" in r.getMessage()) for r in resets] == [(logging.WARNING, True)]
     finally:
         b.close()
 
