@@ -172,6 +172,13 @@ class Progress:
         self.done = 0
         self._t0 = self.line.clock()
 
+    def start(self, total: int | None) -> None:
+        """The work's size is known now (after a first pass over a file, say): count and time from
+        here, so the preparation does not inflate the time left."""
+        self.total = total
+        self.done = 0
+        self._t0 = self.line.clock()
+
     def text(self, detail: str = "") -> str:
         elapsed = self.line.clock() - self._t0
         parts = [f"{self.label} {self.done}" + (f"/{self.total}" if self.total is not None else "")]

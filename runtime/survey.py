@@ -67,7 +67,7 @@ def _samples(path: str, config: Config, progress: Any) -> tuple[list[Any], dict[
     n_images = sum(k.count for k in info.keys.values() if key_path(k.key) == "camera/image")
     if n_images == 0:
         raise UserError(f"tileloc survey: {path}: no camera frames recorded (record with images)")
-    progress.total = n_images
+    progress.start(n_images)
     size_m = config.tiles.size_m
     camera = camera_model(config)
     meter = LineMeter(camera, config.tiles.grout_m / size_m)

@@ -250,3 +250,13 @@ def test_the_fault_suite_counts_its_scenarios_on_the_same_line() -> None:
     assert "tileloc faults: clock_step_back: survived" in lines  # the outcome stays
     assert any(ln.startswith("faults 1/1 (100 %)") for ln in lines) and "\r" not in done.stderr
     assert json.loads(done.stdout)["all_survived"] is True
+
+
+def test_progress_started_after_a_first_pass_times_from_there() -> None:
+    line, out, clock = _line(tty=False)
+    bar = Progress("survey", None, line)
+    clock.t = 30.0  # a first pass over the file, before the work's size is known
+    bar.start(100)
+    clock.t = 40.0
+    bar.advance(50)
+    assert out.getvalue().splitlines()[-1] == "survey 50/100 (50 %), 10 s, ~10 s left"
