@@ -354,7 +354,12 @@ class TileObserver:
         if res is None:
             return None
         reason = str(res[0].quality.get("mismatch_reason", ""))
-        if "lattice" in reason or "scales" in reason or _line_widths_differ(fam1, fam2):
+        if (
+            "lattice" in reason
+            or "scales" in reason
+            or min(_fold_bands(fam1), _fold_bands(fam2)) < _MIN_FOLD_BANDS
+            or _line_widths_differ(fam1, fam2)
+        ):
             res = self._refit_mid_tile(rot, res, theta0, ratio, coherence, spread, shaded)
         return res[0], res[1], res[2]
 
@@ -376,9 +381,10 @@ class TileObserver:
         grout) that shifts the band's phase by a fraction of the difference, a bias the fit's
         residuals hardly show, and to the lattice tests a line offset (or a tilt of its family's
         scale) that is not there. Bands that never cut a line measure the lines where they are.
-        Done when the first fit flagged the frame or its fold bands' amplitudes say the lines
-        differ in width. Without a fit there (too few whole bands), the first fit stands, less
-        the lattice flags it alone raised.
+        Done when the first fit flagged the frame, its fold bands' amplitudes say the lines
+        differ in width, or a family has fewer than _MIN_FOLD_BANDS fold bands (its fit has no
+        residual to show a cut band's bias). Without a fit there (too few whole bands, or a family
+        in one band only), the first fit stands, less the lattice flags it alone raised.
         """
         p = self._period
         hr, wr = rot.shape
@@ -391,7 +397,13 @@ class TileObserver:
             lines.col_tan1, lines.col_fold2, lines.col_phase2, lines.nf1, lines.nt1, lines.nf2, lines.nt2,
             lines.same,
         )  # fmt: skip
-        res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        # One whole band measures a family's phase but not its scale (its scale error and its
+        # intercept are then all but the same unknown): that family takes the other's scale.
+        n1, n2 = _fold_bands(fam1), _fold_bands(fam2)
+        tie = 1 if n1 < 2 <= n2 else (2 if n2 < 2 <= n1 else 0)
+        res = None
+        if min(n1, n2) >= 2 or tie:
+            res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded, tie)
         if res is not None and abs(res[0].y[2] - first[0].y[2]) < QUARTER_PI:
             # Each fit's bound holds unless its own defect strikes (a cut band for the first; too few
             # whole bands for this one, whose residuals then say little): the truth lies within
@@ -538,6 +550,7 @@ class TileObserver:
         coherence: float,
         spread: float,
         shaded: float,
+        tie: int = 0,
     ) -> tuple[Observation, float, float, tuple[float, float]] | None:
         """Weighted robust LS of the local phases of both families (tile units; q_n, q_t moments in tiles):
 
@@ -551,7 +564,9 @@ class TileObserver:
 
         Scale cancels from y1, y2 (a phase is a pixel offset over the period measured in the same
         frame): α measures the frame's own period, the true scale being ratio·px_per_tile/(1 + α).
-        The configured scale is a prior for the fold and a check (`_mismatch`).
+        The configured scale is a prior for the fold and a check (`_mismatch`). `tie` 1 (2):
+        family 1 (2) lies in one fold band and takes the other's scale error (one camera, square
+        pixels): α1 = α2, and no split between them is measured.
         """
         fit = kernels.robust_fit(
             fam1.reshape(8, -1),
@@ -561,6 +576,7 @@ class TileObserver:
             _MIN_BLOCKS_TOTAL,
             fam1.shape[2],
             fam2.shape[2],
+            tie,
         )
         if fit[0] != 0:
             return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
@@ -568,9 +584,16 @@ class TileObserver:
         a1, a2, sa1, sa2, g1, g2, g3, line_res, _, band_noise, ga1, ga2 = (float(v) for v in fit[9:21])
         # One scale for both families (square pixels; px_per_tile_v carries any anisotropy), their
         # inverse-variance mean.
-        wa1, wa2 = 1.0 / max(sa1 * sa1, 1e-18), 1.0 / max(sa2 * sa2, 1e-18)
-        alpha = (wa1 * a1 + wa2 * a2) / (wa1 + wa2)
-        se_alpha = 1.0 / math.sqrt(wa1 + wa2)
+        if tie:
+            if tie == 1:
+                a1, sa1, ga1 = a2, sa2, ga2
+            else:
+                a2, sa2, ga2 = a1, sa1, ga1
+            alpha, se_alpha = a1, sa1
+        else:
+            wa1, wa2 = 1.0 / max(sa1 * sa1, 1e-18), 1.0 / max(sa2 * sa2, 1e-18)
+            alpha = (wa1 * a1 + wa2 * a2) / (wa1 + wa2)
+            se_alpha = 1.0 / math.sqrt(wa1 + wa2)
         measured = ratio / (1.0 + alpha)
         y1 = wrap_half(sol0)
         y2 = wrap_half(sol2)
@@ -690,6 +713,16 @@ class TileObserver:
 # Fold bands whose mean block amplitudes differ by this factor hold lines of different widths
 # (a major line's fundamental is weaker or stronger than a minor one's): refit at mid-tile bands.
 _WIDTH_AMPLITUDE_RATIO = 1.3
+# A family whose fitted blocks lie in fewer fold bands than this is refolded mid-tile whatever its
+# amplitudes say: its intercept, scale and perspective (three terms along its normal) fit three
+# bands all but exactly, so a band biased by a cut line (the amplitude test misses lines of 2 and 4
+# texels: their fundamentals differ by ~10 %) leaves no residual and moves y by most of the bias.
+_MIN_FOLD_BANDS = 4
+
+
+def _fold_bands(fam: np.ndarray) -> int:
+    """How many of a family's fold bands hold at least one fitted block (complete fold)."""
+    return int(np.count_nonzero((fam[1] > 0).any(axis=1)))
 
 
 def _line_widths_differ(fam1: np.ndarray, fam2: np.ndarray) -> bool:

@@ -342,6 +342,7 @@ def robust_fit(
     min_blocks_total: int,
     nt1: int = 1,
     nt2: int = 1,
+    tie: int = 0,
 ) -> np.ndarray:
     """Weighted robust least squares of both families' block phases (see TileObserver._fit).
 
@@ -357,6 +358,9 @@ def robust_fit(
     `nt1`, `nt2` tangent bands a fold band (blocks i·nt .. i·nt + nt − 1 share fold band i).
     Within-band noise: the robust scale (1.4826 × weighted median) of the blocks' residuals about
     their band's median, which a line offset does not inflate (σ² does).
+    `tie` 1 (2): family 1's (2's) phase drift is the other family's scale error, one α for both
+    (square pixels), for a family whose blocks lie in one fold band and so cannot measure its
+    own; its α slot then holds 0 (its Gα too) and the other's the shared scale error.
     """
     out = np.zeros(FIT_SIZE)
     k1 = f1.shape[1]
@@ -389,9 +393,12 @@ def robust_fit(
     d = np.zeros((n, 7))
     obs = np.empty(n)
     p2 = p * p
+    a1_col = 3 if tie == 1 else 1  # the column of family 1's scale error
+    a2_col = 1 if tie == 2 else 3
+    fixed = 1 if tie == 1 else (3 if tie == 2 else -1)  # the tied family's own α: unused, 0
     for i in range(k1):
         d[i, 0] = 1.0
-        d[i, 1] = f1[3, i] / p
+        d[i, a1_col] = f1[3, i] / p
         d[i, 4] = -f1[4, i] / p
         d[i, 5] = -f1[5, i] / p2
         d[i, 6] = -f1[6, i] / p2
@@ -399,7 +406,7 @@ def robust_fit(
     for i in range(k2):
         j = k1 + i
         d[j, 2] = 1.0
-        d[j, 3] = f2[3, i] / p
+        d[j, a2_col] = f2[3, i] / p
         d[j, 4] = f2[4, i] / p
         d[j, 5] = -f2[6, i] / p2
         d[j, 6] = -f2[5, i] / p2
@@ -410,7 +417,7 @@ def robust_fit(
     sol = np.zeros(7)
     resid = np.empty(n)
     for _ in range(3):
-        ok = _solve_normal(d, weights, obs, sol)
+        ok = _solve_normal(d, weights, obs, sol, fixed)
         if not ok:
             out[0] = 3
             return out
@@ -426,7 +433,7 @@ def robust_fit(
             u = resid[i] * inv
             weights[i] = base[i] / (1.0 + u * u)
     inv = np.empty((7, 7))
-    if not _normal_inverse(d, weights, inv):
+    if not _normal_inverse(d, weights, inv, fixed):
         out[0] = 3
         return out
     dof = max(n - 7, 1)
@@ -493,7 +500,9 @@ def robust_fit(
 
 
 @_kernel
-def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def _normal_matrix(d: np.ndarray, weights: np.ndarray, fixed: int) -> np.ndarray:
+    """DᵀWD; parameter `fixed` (robust_fit's tied scale, which no row uses; −1: none) gets a unit
+    diagonal, so that it solves to 0."""
     n, m = d.shape
     a = np.zeros((m, m))
     for i in range(n):
@@ -503,6 +512,8 @@ def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
             if v != 0.0:
                 for c in range(m):
                     a[r, c] += v * d[i, c]
+    if fixed >= 0:
+        a[fixed, fixed] = 1.0
     return a
 
 
@@ -553,10 +564,10 @@ def _lu_solve(lu: np.ndarray, perm: np.ndarray, b: np.ndarray, x: np.ndarray) ->
 
 
 @_kernel
-def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray) -> bool:
+def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray, fixed: int) -> bool:
     """sol = (DᵀWD)⁻¹ DᵀW obs; False if the normal matrix is singular."""
     n, m = d.shape
-    a = _normal_matrix(d, weights)
+    a = _normal_matrix(d, weights, fixed)
     rhs = np.zeros(m)
     for i in range(n):
         v = weights[i] * obs[i]
@@ -573,10 +584,10 @@ def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.n
 
 
 @_kernel
-def _normal_inverse(d: np.ndarray, weights: np.ndarray, inv: np.ndarray) -> bool:
+def _normal_inverse(d: np.ndarray, weights: np.ndarray, inv: np.ndarray, fixed: int) -> bool:
     """(DᵀWD)⁻¹ into `inv` (its diagonal: the parameters' unit variances); False if singular."""
     m = d.shape[1]
-    a = _normal_matrix(d, weights)
+    a = _normal_matrix(d, weights, fixed)
     perm = np.empty(m, dtype=np.int64)
     if not _lu(a, perm):
         return False

@@ -243,7 +243,9 @@ def test_robust_fit_reports_scales_worst_case_gains_and_the_offset_line() -> Non
         g1, g2 = f1.copy(), f2.copy()
         g1[0] += eps * signs[0]
         g2[0] += eps * signs[1]
-        assert abs(K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps == pytest.approx(fit[slot], rel=0.02)
+        assert abs(K.robust_fit(g1, g2, p, 4, 12, 4, 4)[row] - fit[row]) / eps == pytest.approx(
+            fit[slot], rel=0.02
+        )
     # A whole fold band (four blocks: one grout line) laid 0.03 tile off: the line residual shows
     # (three reweighting steps leave part of it in the fit), the within-band noise does not.
     clean_res = fit[16]
@@ -251,3 +253,24 @@ def test_robust_fit_reports_scales_worst_case_gains_and_the_offset_line() -> Non
     off = K.robust_fit(f1, f2, p, 4, 12, 4, 4)
     assert off[16] > 0.008 > 100 * clean_res and off[17] == 4
     assert off[18] < 0.25 * off[16]
+
+
+def test_robust_fit_ties_a_family_in_one_fold_band_to_the_other_scale() -> None:
+    # Family 2's blocks all lie in one fold band (q_n ≈ 20 px): its own scale error is then all but
+    # its intercept again (the untied normal equations are near-singular). Tied, it takes family 1's
+    # scale error (one camera, square pixels) and the intercepts are exact.
+    p = 60.0
+    truth = TRUTH | {"a2": TRUTH["a1"]}
+    f1, f2 = _blocks_from_model(truth, 16, p, seed=9)
+    n = 20.0 + np.linspace(-0.5, 0.5, f2.shape[1])
+    t = f2[4]
+    y = truth["Y2"] + truth["a2"] * n / p + truth["d"] * t / p
+    f2[3], f2[5], f2[6], f2[7] = n, n * n + 30.0, n * t, t * t + 30.0
+    y -= truth["g1"] * f2[6] / p**2 + truth["g2"] * f2[5] / p**2
+    f2[0] = (y + 0.5) % 1.0 - 0.5
+    fit = K.robust_fit(f1, f2, p, 4, 12, 1, 1, 2)
+    assert fit[0] == 0
+    assert fit[1] == pytest.approx(truth["Y1"], abs=1e-9)
+    assert fit[2] == pytest.approx(truth["Y2"], abs=1e-9)
+    assert fit[9] == pytest.approx(truth["a1"], abs=1e-9)  # the shared scale error
+    assert fit[10] == 0.0 and fit[20] == 0.0  # family 2's own slot: unused

@@ -222,3 +222,63 @@ def test_texel_floor_lines_are_no_shadow_edge(floor_rng: int, pose: tuple[float,
     assert obs.quality["shaded_fraction"] == 0.0
     e = component_errors(obs.y, canonicalize(case.pose))
     assert all(abs(e[i]) <= obs.bound[i] for i in range(3)), (e, obs.bound)
+
+
+# Views of the texel floor (256×384: two or three lines a family) whose fold bands cut lines of
+# 2 and 4 texels: every line on the lattice, inside the tolerances, and the error was 1.2–1.6 times
+# the bound. The fold bands' amplitudes did not tell the widths apart (~10 %); a family in fewer
+# than four bands is now always refolded mid-tile, and its fit there has its scale tied to the
+# other family's when it lies in one band only.
+_TEXEL_VIEWS_INSIDE = [
+    (62, (38.56936506916816, 43.54232100742654, 1.2137071222537483)),
+    (11, (28.466141202495436, 8.614607723961768, 3.604561941689902)),
+    (20, (-21.76939039239517, -18.213626982175114, 2.4569241908042265)),
+    (40, (2.4651626523545502, 0.3890585520223624, 0.39584578584238794)),
+    (9, (48.855743412763914, -42.488418412225656, 4.713992080806965)),
+]
+
+
+def _texel_view(floor_rng: int, pose: tuple[float, float, float], on_lattice: bool) -> tuple[object, object]:
+    from tileloc.robustness import DEFAULT_LINE_TOL_TILES, DEFAULT_SCALE_TOL, sample_case
+
+    case = replace(sample_case("texel_floor", np.random.default_rng(floor_rng)), pose=pose)
+    if on_lattice:  # the odd line (3 texels wide, half a texel off) drawn on the lattice
+        offsets = case.floor.line_offsets_tiles
+        case = replace(
+            case, floor=replace(case.floor, line_offsets_tiles=((0.0,) * len(offsets[0]), offsets[1]))
+        )
+    img = render(case.pose, case.render_camera, case.floor, case.effects, np.random.default_rng(0))
+    ob = TileObserver(case.model_camera, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL)
+    ob.observe(img)  # the second frame folds at the first one's measured scale, as a stream does
+    return case, ob.observe(img)
+
+
+@pytest.mark.parametrize(("floor_rng", "pose"), _TEXEL_VIEWS_INSIDE)
+def test_texel_floor_inside_the_tolerances_keeps_its_bound_and_is_not_flagged(
+    floor_rng: int, pose: tuple[float, float, float]
+) -> None:
+    case, obs = _texel_view(floor_rng, pose, on_lattice=True)
+    assert not case.outside_tolerances()  # type: ignore[attr-defined]
+    assert obs is not None
+    assert obs.quality["mismatch"] is False  # type: ignore[attr-defined]
+    assert _within(obs, pose)
+
+
+@pytest.mark.parametrize(
+    ("floor_rng", "pose"),
+    [
+        # bench vision's seed 2, texel_floor frame 25: the unflagged violation (1.2× the bound)
+        (2, (-35.69398804957399, 47.733874025619144, 0.9395931089374667)),
+        (32, (35.64939040088049, -48.323836518349964, 3.4935721597455807)),
+        (4, (-11.946163483532779, -8.908264447093252, 1.646017274394268)),
+    ],
+)
+def test_texel_floor_with_its_line_half_a_texel_off_is_survived_or_flagged(
+    floor_rng: int, pose: tuple[float, float, float]
+) -> None:
+    """The odd line (0.02 tile off, beyond the line tolerance) in view: it is not what moved y
+    there (the same view with the line on the lattice was as far off), the cut bands were."""
+    case, obs = _texel_view(floor_rng, pose, on_lattice=False)
+    assert case.outside_tolerances()  # type: ignore[attr-defined]
+    assert obs is not None
+    assert obs.quality["mismatch"] or _within(obs, pose)  # type: ignore[attr-defined]
