@@ -357,7 +357,8 @@ def robust_fit(
     is that line's offset from the fitted lattice, which a stain in one block does not make):
     `nt1`, `nt2` tangent bands a fold band (blocks i·nt .. i·nt + nt − 1 share fold band i).
     Within-band noise: the robust scale (1.4826 × weighted median) of the blocks' residuals about
-    their band's median, which a line offset does not inflate (σ² does).
+    their band's median (the median block itself left out), which a line offset does not inflate
+    (σ² does).
     `tie` 1 (2): family 1's (2's) phase drift is the other family's scale error, one α for both
     (square pixels), for a family whose blocks lie in one fold band and so cannot measure its
     own; its α slot then holds 0 (its Gα too) and the other's the shared scale error.
@@ -486,8 +487,18 @@ def robust_fit(
                     wts[m] = base[k0 + i]
                     m += 1
             med = _weighted_median(vals, wts)
+            # The block that is the median deviates from it by exactly 0: counted, a band of two or
+            # three blocks gives the spread a zero for every one or two deviations, and its median
+            # says the noise is far below what the blocks show (a line then seems far off the
+            # lattice). In a band of four or more the zero is a quarter or less, as in a median's own
+            # sampling, and the deviations the fit's response to an offset line spreads over the
+            # other bands stay out of the figure.
+            at_median = m <= 3
             for i in range(b0, min(b0 + nt, kf)):
                 if base[k0 + i] > 0:
+                    if at_median and resid[k0 + i] == med:
+                        at_median = False
+                        continue
                     spread[k0 + i] = abs(resid[k0 + i] - med)
                     spread_w[k0 + i] = base[k0 + i]
             if abs(med) > worst:
