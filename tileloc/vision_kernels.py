@@ -501,8 +501,15 @@ def robust_fit(
                         continue
                     spread[k0 + i] = abs(resid[k0 + i] - med)
                     spread_w[k0 + i] = base[k0 + i]
-            if abs(med) > worst:
-                worst = abs(med)
+            # The line's offset as evidence: the median, which one spoiled block (a stain, an
+            # unmasked shadow edge) cannot move in a band of three or more; in a band of two it is
+            # one block's figure, so there both blocks must show the offset (the smaller of two of
+            # one sign, else none).
+            line = med
+            if m == 2:
+                line = 0.0 if vals[0] * vals[1] <= 0.0 else min(abs(vals[0]), abs(vals[1]))
+            if abs(line) > worst:
+                worst = abs(line)
                 worst_n = m
     out[16] = worst
     out[17] = worst_n
