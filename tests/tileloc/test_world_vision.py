@@ -282,3 +282,42 @@ def test_texel_floor_with_its_line_half_a_texel_off_is_survived_or_flagged(
     assert case.outside_tolerances()  # type: ignore[attr-defined]
     assert obs is not None
     assert obs.quality["mismatch"] or _within(obs, pose)  # type: ignore[attr-defined]
+
+
+def test_an_exact_lattice_with_a_thin_shadow_strip_is_not_flagged() -> None:
+    """The robustness set's seed 11, `combined` frame 16: light grout, marble, stains and a thin
+    shadow strip (5 % of the frame) the shadow-edge mask does not take. The strip spoils one block
+    of a fold band of two, which was that band's median: a `lattice` flag on an exact lattice.
+    A band of two shows a line off only when both its blocks do."""
+    floor = FloorModel(
+        grout_width_tiles=0.07766990291262135,
+        tile_level=120.0,
+        grout_level=215.0,
+        marble_amplitude=18.0,
+        stains_per_tile=0.6,
+        dirt_per_tile=3.0,
+        seed=0,
+    )
+    fx = Effects(
+        noise_sigma=4.32,
+        blur_sigma_px=0.962,
+        gradient=0.0977,
+        gradient_angle_rad=1.8774,
+        vignetting=0.1994,
+        shadow_fraction=0.0513,
+        shadow_angle_rad=4.9348,
+        tilt_rad=0.00165,
+        tilt_axis_rad=4.5131,
+        motion_blur_px=2.53,
+        jpeg_quality=90,
+    )
+    pose = (-24.291881602551747, 11.446076391679462, 1.9363030652005109)
+    from tileloc.robustness import DEFAULT_LINE_TOL_TILES, DEFAULT_SCALE_TOL
+
+    ob = TileObserver(CAM, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL)
+    img = render(pose, CAM, floor, fx, np.random.default_rng(0))
+    ob.observe(img)
+    obs = ob.observe(img)
+    assert obs is not None
+    assert obs.quality["mismatch"] is False, obs.quality.get("mismatch_reason")
+    assert _within(obs, pose)
