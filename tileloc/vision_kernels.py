@@ -342,6 +342,7 @@ def robust_fit(
     min_blocks_total: int,
     nt1: int = 1,
     nt2: int = 1,
+    tie: int = 0,
 ) -> np.ndarray:
     """Weighted robust least squares of both families' block phases (see TileObserver._fit).
 
@@ -357,10 +358,14 @@ def robust_fit(
     is that line's offset from the fitted lattice, which a stain in one block does not make):
     `nt1`, `nt2` tangent bands a fold band (blocks i·nt .. i·nt + nt − 1 share fold band i).
     Within-band noise: the robust scale (1.4826 × weighted median) of the blocks' residuals about
-    their band's median, which a line offset does not inflate (σ² does). σ²_band: σ²'s counterpart
-    about each band's weighted mean residual (final weights, a band's mean and two of the fit's
-    parameters being the degrees of freedom it takes), and Σw the final weights' sum: with them the
-    caller can tell the noise in σ² from what line offsets within a tolerance put there.
+    their band's median (the median block itself left out), which a line offset does not inflate
+    (σ² does). σ²_band: σ²'s counterpart about each band's weighted mean residual (final weights, a
+    band's mean and two of the fit's parameters being the degrees of freedom it takes), and Σw the
+    final weights' sum: with them the caller can tell the noise in σ² from what line offsets within
+    a tolerance put there.
+    `tie` 1 (2): family 1's (2's) phase drift is the other family's scale error, one α for both
+    (square pixels), for a family whose blocks lie in one fold band and so cannot measure its
+    own; its α slot then holds 0 (its Gα too) and the other's the shared scale error.
     """
     out = np.zeros(FIT_SIZE)
     k1 = f1.shape[1]
@@ -393,9 +398,12 @@ def robust_fit(
     d = np.zeros((n, 7))
     obs = np.empty(n)
     p2 = p * p
+    a1_col = 3 if tie == 1 else 1  # the column of family 1's scale error
+    a2_col = 1 if tie == 2 else 3
+    fixed = 1 if tie == 1 else (3 if tie == 2 else -1)  # the tied family's own α: unused, 0
     for i in range(k1):
         d[i, 0] = 1.0
-        d[i, 1] = f1[3, i] / p
+        d[i, a1_col] = f1[3, i] / p
         d[i, 4] = -f1[4, i] / p
         d[i, 5] = -f1[5, i] / p2
         d[i, 6] = -f1[6, i] / p2
@@ -403,7 +411,7 @@ def robust_fit(
     for i in range(k2):
         j = k1 + i
         d[j, 2] = 1.0
-        d[j, 3] = f2[3, i] / p
+        d[j, a2_col] = f2[3, i] / p
         d[j, 4] = f2[4, i] / p
         d[j, 5] = -f2[6, i] / p2
         d[j, 6] = -f2[5, i] / p2
@@ -414,7 +422,7 @@ def robust_fit(
     sol = np.zeros(7)
     resid = np.empty(n)
     for _ in range(3):
-        ok = _solve_normal(d, weights, obs, sol)
+        ok = _solve_normal(d, weights, obs, sol, fixed)
         if not ok:
             out[0] = 3
             return out
@@ -430,7 +438,7 @@ def robust_fit(
             u = resid[i] * inv
             weights[i] = base[i] / (1.0 + u * u)
     inv = np.empty((7, 7))
-    if not _normal_inverse(d, weights, inv):
+    if not _normal_inverse(d, weights, inv, fixed):
         out[0] = 3
         return out
     dof = max(n - 7, 1)
@@ -501,12 +509,29 @@ def robust_fit(
                         band_ss += weights[k0 + i] * dv * dv
                 band_used += m
                 band_n += 1
+            # The block that is the median deviates from it by exactly 0: counted, a band of two or
+            # three blocks gives the spread a zero for every one or two deviations, and its median
+            # says the noise is far below what the blocks show (a line then seems far off the
+            # lattice). In a band of four or more the zero is a quarter or less, as in a median's own
+            # sampling, and the deviations the fit's response to an offset line spreads over the
+            # other bands stay out of the figure.
+            at_median = m <= 3
             for i in range(b0, min(b0 + nt, kf)):
                 if base[k0 + i] > 0:
+                    if at_median and resid[k0 + i] == med:
+                        at_median = False
+                        continue
                     spread[k0 + i] = abs(resid[k0 + i] - med)
                     spread_w[k0 + i] = base[k0 + i]
-            if abs(med) > worst:
-                worst = abs(med)
+            # The line's offset as evidence: the median, which one spoiled block (a stain, an
+            # unmasked shadow edge) cannot move in a band of three or more; in a band of two it is
+            # one block's figure, so there both blocks must show the offset (the smaller of two of
+            # one sign, else none).
+            line = med
+            if m == 2:
+                line = 0.0 if vals[0] * vals[1] <= 0.0 else min(abs(vals[0]), abs(vals[1]))
+            if abs(line) > worst:
+                worst = abs(line)
                 worst_n = m
     out[16] = worst
     out[17] = worst_n
@@ -518,7 +543,9 @@ def robust_fit(
 
 
 @_kernel
-def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def _normal_matrix(d: np.ndarray, weights: np.ndarray, fixed: int) -> np.ndarray:
+    """DᵀWD; parameter `fixed` (robust_fit's tied scale, which no row uses; −1: none) gets a unit
+    diagonal, so that it solves to 0."""
     n, m = d.shape
     a = np.zeros((m, m))
     for i in range(n):
@@ -528,6 +555,8 @@ def _normal_matrix(d: np.ndarray, weights: np.ndarray) -> np.ndarray:
             if v != 0.0:
                 for c in range(m):
                     a[r, c] += v * d[i, c]
+    if fixed >= 0:
+        a[fixed, fixed] = 1.0
     return a
 
 
@@ -578,10 +607,10 @@ def _lu_solve(lu: np.ndarray, perm: np.ndarray, b: np.ndarray, x: np.ndarray) ->
 
 
 @_kernel
-def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray) -> bool:
+def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.ndarray, fixed: int) -> bool:
     """sol = (DᵀWD)⁻¹ DᵀW obs; False if the normal matrix is singular."""
     n, m = d.shape
-    a = _normal_matrix(d, weights)
+    a = _normal_matrix(d, weights, fixed)
     rhs = np.zeros(m)
     for i in range(n):
         v = weights[i] * obs[i]
@@ -598,10 +627,10 @@ def _solve_normal(d: np.ndarray, weights: np.ndarray, obs: np.ndarray, sol: np.n
 
 
 @_kernel
-def _normal_inverse(d: np.ndarray, weights: np.ndarray, inv: np.ndarray) -> bool:
+def _normal_inverse(d: np.ndarray, weights: np.ndarray, inv: np.ndarray, fixed: int) -> bool:
     """(DᵀWD)⁻¹ into `inv` (its diagonal: the parameters' unit variances); False if singular."""
     m = d.shape[1]
-    a = _normal_matrix(d, weights)
+    a = _normal_matrix(d, weights, fixed)
     perm = np.empty(m, dtype=np.int64)
     if not _lu(a, perm):
         return False

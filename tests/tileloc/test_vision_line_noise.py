@@ -9,7 +9,6 @@ spread within their own fold band (a band holds one line), whichever is larger.
 from __future__ import annotations
 
 import math
-import statistics
 
 import numpy as np
 
@@ -54,8 +53,9 @@ def test_on_a_laid_floor_the_bound_is_narrower_than_the_fits_noise_would_make_it
         widths.append(obs.bound[0] + obs.bound[1])
         old_widths.append(widths[-1] + 8.0 * se * (1.0 - f))
     # Where the view's offsets happen to be large they are most of the residuals (up to 1 mm
-    # against a pixel noise of ~0.1 mm a block): those frames had the widest bounds.
-    assert statistics.median(factors) < 0.9
+    # against a pixel noise of ~0.1 mm a block): those frames had the widest bounds. (A view with a
+    # family in few fold bands is refolded mid-tile, whose bands may leave the factor at 1.)
+    assert sum(f < 0.8 for f in factors) >= len(factors) // 3, factors
     assert max(widths) < 0.95 * max(old_widths)
 
 
