@@ -174,6 +174,17 @@ class RoboteqClient:
             k.first_request_ns = now
         return True
 
+    def _ask(self, k: Controller, key: tuple[int, int], now: int) -> bool:
+        """An SDO upload of `key` from k, unless one is already in flight (its answer or its
+        timeout clears it); True when asked now."""
+        if key in k.pending:
+            return False
+        self._send(
+            can.Message(arbitration_id=SDO_RX_BASE + k.node_id, data=sdo_upload(*key), is_extended_id=False)
+        )
+        k.pending[key] = now
+        return True
+
     def send_commands(self, wanted: dict[str, int], now: int) -> None:
         """Motor command `wanted[side]` to that channel of every controller."""
         r = self.profile.roboteq
@@ -251,15 +262,7 @@ class RoboteqClient:
                 continue
             k.telemetry_asked_ns = now
             for key in TELEMETRY_KEYS:
-                if key not in k.pending:
-                    self._send(
-                        can.Message(
-                            arbitration_id=SDO_RX_BASE + k.node_id,
-                            data=sdo_upload(*key),
-                            is_extended_id=False,
-                        )
-                    )
-                    k.pending[key] = now
+                self._ask(k, key, now)
 
     # -- what the devices say, as one limit for both sides ------------------------------------
     def limit(self) -> tuple[float, str]:
@@ -334,18 +337,8 @@ class RoboteqClient:
         r = self.profile.roboteq
         for k in queried:
             for side in SIDES:
-                key = (r.speed_index, r.channels[side])
-                if key not in k.pending:
-                    self._send(
-                        can.Message(
-                            arbitration_id=SDO_RX_BASE + k.node_id,
-                            data=sdo_upload(*key),
-                            is_extended_id=False,
-                        )
-                    )
-                    k.pending[key] = now
-                    if k.first_request_ns is None:
-                        k.first_request_ns = now
+                if self._ask(k, (r.speed_index, r.channels[side]), now) and k.first_request_ns is None:
+                    k.first_request_ns = now
         return True
 
     def expire(self, now: int) -> None:
