@@ -197,22 +197,30 @@ def solve_axis(samples: list[LineSample]) -> AxisSurvey:
     if len(lines) < 3:
         return AxisSurvey((), (), (), (), 0.0)
     li = {k: i for i, k in enumerate(lines)}
-    fi = {f: i for i, f in enumerate(frames)}
-    n_l, n_f = len(lines), len(frames)
-    a = np.zeros((len(used), n_l + 2 * n_f))
-    b = np.empty(len(used))
-    for row, s in enumerate(used):
-        a[row, li[s.line]] = 1.0
-        a[row, n_l + 2 * fi[s.frame]] = 1.0
-        a[row, n_l + 2 * fi[s.frame] + 1] = s.lever_tiles
-        b[row] = s.offset_tiles
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    resid = b - a @ sol
-    dof = max(len(used) - np.linalg.matrix_rank(a), 1)
-    sigma = math.sqrt(float(resid @ resid) / dof)
+    n_l = len(lines)
+    # Each frame's c_f and s_f are eliminated in closed form (its rows projected off [1, r]), so
+    # the normal equations are the lines' alone, however many frames: n_l × n_l, not frames².
+    normal = np.zeros((n_l, n_l))
+    rhs = np.zeros(n_l)
+    projected: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    frame_rank = 0
+    for f in frames:
+        ss = by_frame[f]
+        idx = np.array([li[s.line] for s in ss])
+        x = np.column_stack([np.ones(len(ss)), [s.lever_tiles for s in ss]])
+        m = np.eye(len(ss)) - x @ np.linalg.pinv(x)
+        bf = np.array([s.offset_tiles for s in ss])
+        normal[np.ix_(idx, idx)] += m
+        rhs[idx] += m @ bf
+        projected.append((idx, m, bf))
+        frame_rank += int(np.linalg.matrix_rank(x))
+    pinv_n = np.linalg.pinv(normal)
+    o = pinv_n @ rhs
+    ss_res = sum(float(np.sum((m @ (bf - o[idx])) ** 2)) for idx, m, bf in projected)
+    dof = max(len(used) - frame_rank - int(np.linalg.matrix_rank(normal)), 1)
+    sigma = math.sqrt(ss_res / dof)
     ks = np.asarray(lines, dtype=np.float64)
     counts = np.bincount([li[s.line] for s in used], minlength=n_l).astype(np.float64)
-    o = sol[:n_l]
     keep = [i for i in range(n_l) if counts[i] >= MIN_SAMPLES]
     if len(keep) < 3:
         return AxisSurvey((), (), (), (), sigma)
@@ -223,7 +231,7 @@ def solve_axis(samples: list[LineSample]) -> AxisSurvey:
     coef, *_ = np.linalg.lstsq(g * sw[:, None], o * sw, rcond=None)
     o = o - g @ coef
     # Each line's standard error, from the normal equations restricted to the gauge-free part.
-    cov = sigma * sigma * np.linalg.pinv(a.T @ a)[:n_l, :n_l]
+    cov = sigma * sigma * pinv_n
     proj = np.eye(n_l) - g @ np.linalg.pinv(g * sw[:, None]) * sw[None, :]
     se = np.sqrt(np.maximum(np.diag(proj @ cov @ proj.T), 0.0))
     bounds = SURVEY_K * se + _FLOOR_TILES
