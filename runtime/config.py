@@ -89,6 +89,13 @@ class CameraConfig(Section):
     distortion: list[float] = []
     mount_offset_m: tuple[float, float] = (0.0, 0.0)
     mount_yaw_rad: float = 0.0
+    # The camera's tilt away from straight down, about the image axis at tilt_axis_rad, known to
+    # ± tilt_tol_rad: measure it with `tileloc calibrate --tilt run.mcap`. With tilt_tol_rad unset
+    # the tilt is unknown and the vision fits its perspective in every frame, which costs ~1.5×
+    # the line tolerance in every bound instead of ~1× (docs/tolerances.md, "Camera tilt").
+    tilt_rad: Annotated[float, msgspec.Meta(gt=-0.2, lt=0.2)] = 0.0
+    tilt_axis_rad: float = 0.0
+    tilt_tol_rad: Annotated[float, msgspec.Meta(ge=0, lt=0.2)] | None = None
     # Hardware capture (drivers/camera): an OpenCV VideoCapture source.
     device: str = "/dev/video0"
     exposure: float | None = None

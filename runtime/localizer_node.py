@@ -31,7 +31,7 @@ from tileloc.localizer import Estimate as CoreEstimate
 from tileloc.localizer import InputStatus, Localizer, metric_interval
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
-from tileloc.runtime.models import camera_model, line_tol_m, localizer_params
+from tileloc.runtime.models import camera_model, camera_tilt, line_tol_m, localizer_params
 from tileloc.runtime.node import Context, Input, Node
 from tileloc.vision import TileObserver
 
@@ -135,6 +135,7 @@ class LocalizerNode(Node):
             method=config.camera.vision_method,
             line_tol_tiles=line_tol_m(config) / (t.size_m - t.size_tol_m),
             scale_tol=config.camera.scale_tol,
+            tilt=camera_tilt(config),
         )
         self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None
         self._resumed = False
@@ -400,11 +401,16 @@ class LocalizerNode(Node):
         else:
             mismatch = bool(obs.quality.get("mismatch", False))
             if mismatch:
-                # The figures that flagged it (the vision names them), as one health string.
+                # Why, and the figures that flagged it (the vision names them), as one health string.
                 self._mismatch_figure = " ".join(
-                    f"{k}={float(v):.6g}"
-                    for k, v in sorted(obs.quality.items())
-                    if k != "mismatch" and _finite_number(v) and ("mismatch" in k or "scale" in k)
+                    [f"reason={obs.quality.get('mismatch_reason', '?')}"]
+                    + [
+                        f"{k}={float(v):.6g}"
+                        for k, v in sorted(obs.quality.items())
+                        if k != "mismatch"
+                        and _finite_number(v)
+                        and any(w in k for w in ("mismatch", "scale", "tilt", "line_residual", "line_allowed"))
+                    ]
                 )
             self.ctx.publish(
                 "state/observation",

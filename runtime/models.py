@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from tileloc.camera import CameraModel
+from tileloc.camera import CameraModel, CameraTilt
 from tileloc.control import ControlParams, Lissajous
 from tileloc.localizer import LocalizerParams
 from tileloc.runtime.config import Config, ConfigError
@@ -40,6 +40,17 @@ def camera_model(config: Config) -> CameraModel:
             **kwargs,  # type: ignore[arg-type]
         )
     except (TypeError, ValueError) as exc:
+        raise ConfigError(f"camera: {exc}") from None
+
+
+def camera_tilt(config: Config) -> CameraTilt | None:
+    """The calibrated tilt from camera.tilt_* (None: not calibrated, the vision fits it per frame)."""
+    c = config.camera
+    if c.tilt_tol_rad is None:
+        return None
+    try:
+        return CameraTilt(tilt_rad=c.tilt_rad, axis_rad=c.tilt_axis_rad, tol_rad=c.tilt_tol_rad)
+    except ValueError as exc:
         raise ConfigError(f"camera: {exc}") from None
 
 

@@ -64,6 +64,8 @@ def base_effects(config: Config) -> Effects:
         shadow_level=s.shadow_level,
         exposure=s.exposure,
         jpeg_quality=s.jpeg_quality,
+        tilt_rad=c.tilt_rad,
+        tilt_axis_rad=c.tilt_axis_rad,
     )
 
 

@@ -157,3 +157,47 @@ class CameraModel:
         cx, cy = self.centre_px
         s, sv = self.px_per_tile, self.px_per_tile_v
         return np.array([[0.0, -1.0 / sv, cy / sv], [-1.0 / s, 0.0, cx / s]])
+
+
+@dataclass(frozen=True)
+class CameraTilt:
+    """A camera's tilt away from straight down, as calibrated (`tileloc calibrate --tilt`), and how
+    well it is known.
+
+    `tilt_rad` about an image-plane axis at `axis_rad` (the renderer's convention, tileloc.render:
+    rotation about that axis through the floor point the principal point sees). To first order a
+    tilt is the perspective a ↦ a + a·(t·a) of image points a (tile units about the principal point,
+    u right, v down), t = tilt_rad·(s/f)·(−sin axis, cos axis) per tile, s px per tile, f the focal
+    length in px: a floor point on the side the camera leans toward is farther, so it looks closer
+    to the centre. `tol_rad` bounds |true tilt vector − this one| (any direction).
+    """
+
+    tilt_rad: float
+    axis_rad: float = 0.0
+    tol_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("tilt_rad", "axis_rad", "tol_rad"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"camera tilt {name} must be finite, got {getattr(self, name)}")
+        if not 0.0 <= self.tol_rad < 0.2:
+            raise ValueError(f"camera tilt tol_rad must be in [0, 0.2), got {self.tol_rad}")
+        if abs(self.tilt_rad) >= 0.2:
+            raise ValueError(f"camera tilt {self.tilt_rad} rad is not a downward camera's (|tilt| < 0.2)")
+
+    def perspective_per_tile(self, px_per_tile: float, focal_px: float) -> tuple[float, float]:
+        """t = (t_u, t_v), per tile of the image frame, for a camera s px per tile, f px focal."""
+        k = self.tilt_rad * px_per_tile / focal_px
+        return -k * math.sin(self.axis_rad), k * math.cos(self.axis_rad)
+
+    def perspective_tol_per_tile(self, px_per_tile: float, focal_px: float) -> float:
+        """|Δt| for a tilt vector off by tol_rad."""
+        return self.tol_rad * px_per_tile / focal_px
+
+    @staticmethod
+    def from_perspective(
+        t_u: float, t_v: float, px_per_tile: float, focal_px: float, tol_rad: float
+    ) -> CameraTilt:
+        """The tilt whose perspective is (t_u, t_v) per tile: perspective_per_tile's inverse."""
+        k = math.hypot(t_u, t_v) * focal_px / px_per_tile
+        return CameraTilt(tilt_rad=k, axis_rad=math.atan2(-t_u, t_v) if k > 0 else 0.0, tol_rad=tol_rad)

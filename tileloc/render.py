@@ -332,7 +332,7 @@ class FloorRenderer:
         reach_tiles = float(np.max(np.hypot(a1, a2))) * 1.3 + 1.0
         self._pad = int(math.ceil(reach_tiles * self.texels_per_tile))
         self.texture = np.pad(atlas, self._pad, mode="wrap")
-        self._maps: OrderedDict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._maps: OrderedDict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = OrderedDict()
         h, w = camera.height, camera.width
         bank_rng = np.random.default_rng(_NOISE_BANK_SEED)
         bank = bank_rng.standard_normal((h + 97, w + 131), dtype=np.float32)
@@ -355,8 +355,9 @@ class FloorRenderer:
 
     # -- geometry ----------------------------------------------------------------------------------
     def robot_maps(self, tilt_rad: float = 0.0, tilt_axis_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Per pixel, the robot-frame point a (tile units) it sees, for this tilt (cached)."""
-        key = (float(tilt_rad), float(tilt_axis_rad))
+        """Per pixel, the robot-frame point a (tile units) it sees, for this tilt (cached; the
+        simulator points a renderer at cameras of drifting scale, hence the scale in the key)."""
+        key = (float(self.camera.px_per_tile), float(tilt_rad), float(tilt_axis_rad))
         if key in self._maps:
             self._maps.move_to_end(key)
             return self._maps[key]

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from tileloc import vision_kernels as kernels
-from tileloc.camera import CameraModel
+from tileloc.camera import CameraModel, CameraTilt
 from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
 
 HALF_PI = math.pi / 2.0
@@ -190,12 +190,15 @@ class TileObserver:
         bound_scale: float = 1.0,
         line_tol_tiles: float = 0.0,
         scale_tol: float = _DEFAULT_SCALE_TOL,
+        tilt: CameraTilt | None = None,
     ) -> None:
         """`line_tol_tiles`: how far a grout line may lie off the lattice, in tiles of the shortest
         period the model allows (tiles.line_tol_m / (tiles.size_m − tiles.size_tol_m)); it widens
         every bound and sets how far the lines may stray from the fitted lattice before a frame is
         a mismatch. `scale_tol`: the relative uncertainty of camera.px_per_tile (camera.scale_tol);
-        a frame measuring its scale outside it is a mismatch."""
+        a frame measuring its scale outside it is a mismatch. `tilt`: the camera's calibrated tilt
+        (`tileloc calibrate --tilt`); the fit then takes its perspective as known, within the
+        tilt's tolerance, instead of fitting it in every frame (tile-math.md, "Why 1.5"): None fits it."""
         if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be a CameraModel, got {type(camera).__name__}")
         if method not in self.METHODS:
@@ -211,6 +214,9 @@ class TileObserver:
         self.bound_scale = float(bound_scale)
         self.line_tol_tiles = float(line_tol_tiles)
         self.scale_tol = float(scale_tol)
+        if tilt is not None and not isinstance(tilt, CameraTilt):
+            raise TypeError(f"tilt must be a CameraTilt or None, got {type(tilt).__name__}")
+        self.tilt = tilt
         # The scale the fold resamples at, relative to camera.px_per_tile: the last frame's
         # measurement (a camera's height changes slowly), so a camera a few % off its configured
         # scale folds at its own period and needs no second fold.
@@ -568,6 +574,16 @@ class TileObserver:
         family 1 (2) lies in one fold band and takes the other's scale error (one camera, square
         pixels): α1 = α2, and no split between them is measured.
         """
+        # The grid frame's (q1, q2) in the image frame's tile units (u right, v down) is
+        # a = M·q, M = [[sin θ0, −cos θ0], [−cos θ0, −sin θ0]] (the fold's resampling, step 2): an
+        # orthogonal reflection, so M⁻¹ = M and the perspective a·(t·a) in the image frame is q·(g·q)
+        # with g = M·t in the grid frame.
+        ct, st = math.cos(theta0), math.sin(theta0)
+        g_known = 0
+        gk1 = gk2 = 0.0
+        if self.tilt is not None:
+            tu, tv = self.tilt.perspective_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
+            g_known, gk1, gk2 = 1, st * tu - ct * tv, -ct * tu - st * tv
         fit = kernels.robust_fit(
             fam1.reshape(8, -1),
             fam2.reshape(8, -1),
@@ -577,6 +593,9 @@ class TileObserver:
             fam1.shape[2],
             fam2.shape[2],
             tie,
+            g_known,
+            gk1,
+            gk2,
         )
         if fit[0] != 0:
             return None  # too little of the grid visible (occlusion, shadow), or a degenerate fit
@@ -623,7 +642,27 @@ class TileObserver:
             + _SCALE_K * math.sqrt(sa1 * sa1 + sa2 * sa2),
         }
         quality["noise_factor"] = noise
+        pg1, pg2 = float(fit[23]), float(fit[24])
+        quality["perspective_u"] = st * pg1 - ct * pg2
+        quality["perspective_v"] = -ct * pg1 - st * pg2
+        quality["perspective_se"] = math.hypot(float(fit[31]), float(fit[32]))
+        if g_known:
+            # The calibrated tilt is a check too: a frame that shows a perspective further from it
+            # than its tolerance and _SCALE_K standard errors is a mismatch (the camera was knocked).
+            quality["tilt_excess"] = (
+                math.hypot(pg1 - gk1, pg2 - gk2)
+                - self.tilt.perspective_tol_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
+                - _SCALE_K * float(quality["perspective_se"])
+            )
         bound = self._bound((se1 * noise, se2 * noise, se3 * noise), (g1, g2, g3), measured, quality)
+        if bound is not None and g_known:
+            # The calibrated perspective is known to ± a disc of radius g_tol (any direction, so the
+            # grid's rotation does not change it): it moves y by at most |∂y/∂g|·g_tol.
+            g_tol = self.tilt.perspective_tol_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
+            bias = tuple(math.hypot(float(fit[25 + 2 * r]), float(fit[26 + 2 * r])) * g_tol for r in range(3))
+            bound = (bound[0] + bias[0], bound[1] + bias[1], bound[2] + bias[2])
+            quality["tilt_bias_tiles"] = max(bias[0], bias[1])
+            quality["bound_px"] = max(bound[0], bound[1]) * self.camera.px_per_tile
         if bound is None:
             return None
         self._mismatch(quality, band_noise)
@@ -674,6 +713,8 @@ class TileObserver:
             reasons.append("lattice")
         if unmasked and abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
             reasons.append("scales")
+        if float(quality.get("tilt_excess", -1.0)) > 0.0:
+            reasons.append("tilt")
         quality["line_allowed_tiles"] = allowed
         quality["mismatch"] = bool(reasons)
         if reasons:

@@ -330,7 +330,7 @@ def _blocks(s: np.ndarray, c: np.ndarray, p: int) -> np.ndarray:
     return out
 
 
-FIT_SIZE = 23  # robust_fit's output length
+FIT_SIZE = 33  # robust_fit's output length
 
 
 @_kernel
@@ -343,6 +343,9 @@ def robust_fit(
     nt1: int = 1,
     nt2: int = 1,
     tie: int = 0,
+    g_known: int = 0,
+    g1_known: float = 0.0,
+    g2_known: float = 0.0,
 ) -> np.ndarray:
     """Weighted robust least squares of both families' block phases (see TileObserver._fit).
 
@@ -366,6 +369,13 @@ def robust_fit(
     `tie` 1 (2): family 1's (2's) phase drift is the other family's scale error, one α for both
     (square pixels), for a family whose blocks lie in one fold band and so cannot measure its
     own; its α slot then holds 0 (its Gα too) and the other's the shared scale error.
+    `g_known` 1: the perspective (g1, g2) is the calibrated camera's, given in the grid frame, and
+    is not fitted: its terms are taken off the phases. Slots 23–24 hold the perspective the frame
+    shows and 31–32 its standard errors: the fitted g, or with g given, the given g plus what the
+    residuals still hold (the free fit's g at the same weights), so a camera tilted off its
+    calibration shows. 25–30: the responses ∂Y1/∂g1, ∂Y1/∂g2, ∂Y2/∂g1, ∂Y2/∂g2, ∂δ/∂g1, ∂δ/∂g2 of
+    the estimator at its final weights with g given (0 when g is fitted: it absorbs any g), so a
+    given g off by Δg moves Y1 by ∂Y1/∂g·Δg.
     """
     out = np.zeros(FIT_SIZE)
     k1 = f1.shape[1]
@@ -400,7 +410,10 @@ def robust_fit(
     p2 = p * p
     a1_col = 3 if tie == 1 else 1  # the column of family 1's scale error
     a2_col = 1 if tie == 2 else 3
-    fixed = 1 if tie == 1 else (3 if tie == 2 else -1)  # the tied family's own α: unused, 0
+    # Parameters no row uses (bit k: column k), solved to 0: the tied family's own α, a known g.
+    fixed = 2 if tie == 1 else (8 if tie == 2 else 0)
+    if g_known:
+        fixed |= 96
     for i in range(k1):
         d[i, 0] = 1.0
         d[i, a1_col] = f1[3, i] / p
@@ -416,6 +429,14 @@ def robust_fit(
         d[j, 5] = -f2[6, i] / p2
         d[j, 6] = -f2[5, i] / p2
         obs[j] = _wrap_half(f2[0, i] - ref2)
+    dg = np.zeros((n, 2))
+    if g_known:
+        for i in range(n):
+            dg[i, 0] = d[i, 5]
+            dg[i, 1] = d[i, 6]
+            obs[i] -= d[i, 5] * g1_known + d[i, 6] * g2_known
+            d[i, 5] = 0.0
+            d[i, 6] = 0.0
     w_max = w.max()
     base = w / w_max
     weights = base.copy()
@@ -466,6 +487,63 @@ def robust_fit(
                 acc += inv[r, k] * d[i, k]
             g += abs(acc * weights[i])
         out[slot] = g
+    if g_known:
+        # What perspective the residuals still hold (the free fit's g less the given one, at these
+        # weights, Frisch–Waugh): with the residuals orthogonal to the fitted columns, Δg solves
+        # (GᵀWG − PᵀA⁻¹P)·Δg = GᵀW·r, P = DᵀWG, G the perspective's columns.
+        gwg = np.zeros((2, 2))
+        gwr = np.zeros(2)
+        pm = np.zeros((7, 2))
+        for i in range(n):
+            wi = weights[i]
+            for a in range(2):
+                gwr[a] += dg[i, a] * wi * resid[i]
+                for b in range(2):
+                    gwg[a, b] += dg[i, a] * wi * dg[i, b]
+                for k in range(7):
+                    pm[k, a] += d[i, k] * wi * dg[i, a]
+        for a in range(2):
+            for b in range(2):
+                acc = 0.0
+                for k in range(7):
+                    for k2 in range(7):
+                        acc += pm[k, a] * inv[k, k2] * pm[k2, b]
+                gwg[a, b] -= acc
+        det = gwg[0, 0] * gwg[1, 1] - gwg[0, 1] * gwg[1, 0]
+        if det > 0.0 and math.isfinite(det):
+            i00, i11, i01 = gwg[1, 1] / det, gwg[0, 0] / det, -gwg[0, 1] / det
+            dg1 = i00 * gwr[0] + i01 * gwr[1]
+            dg2 = i01 * gwr[0] + i11 * gwr[1]
+            out[23] = g1_known + dg1
+            out[24] = g2_known + dg2
+            # The free fit's residual mean square: σ² less what Δg explains (a tilt off its
+            # calibration inflates σ², and with it the very standard errors that should show it).
+            s2 = max((sigma2 * dof - (dg1 * gwr[0] + dg2 * gwr[1])) / max(dof - 2, 1), 0.0)
+            out[31] = math.sqrt(max(i00 * s2, 0.0))
+            out[32] = math.sqrt(max(i11 * s2, 0.0))
+        else:
+            out[23] = g1_known
+            out[24] = g2_known
+            out[31] = math.inf
+            out[32] = math.inf
+        for slot, r in ((25, 0), (27, 2), (29, 4)):
+            h1 = 0.0
+            h2 = 0.0
+            for i in range(n):
+                acc = 0.0
+                for k in range(7):
+                    acc += inv[r, k] * d[i, k]
+                acc *= weights[i]
+                h1 += acc * dg[i, 0]
+                h2 += acc * dg[i, 1]
+            # The given g's terms were taken off the phases: a given g too large by Δg moves Y by −h·Δg.
+            out[slot] = -h1
+            out[slot + 1] = -h2
+    else:
+        out[23] = sol[5]
+        out[24] = sol[6]
+        out[31] = math.sqrt(max(inv[5, 5] * sigma2, 0.0))
+        out[32] = math.sqrt(max(inv[6, 6] * sigma2, 0.0))
     worst = 0.0
     worst_n = 0.0
     # Each fitted block's residual about its band's median: noise and texture, not line offsets.
@@ -544,8 +622,8 @@ def robust_fit(
 
 @_kernel
 def _normal_matrix(d: np.ndarray, weights: np.ndarray, fixed: int) -> np.ndarray:
-    """DᵀWD; parameter `fixed` (robust_fit's tied scale, which no row uses; −1: none) gets a unit
-    diagonal, so that it solves to 0."""
+    """DᵀWD; the parameters in bit mask `fixed` (robust_fit's tied scale and known perspective,
+    which no row uses) get a unit diagonal, so that they solve to 0."""
     n, m = d.shape
     a = np.zeros((m, m))
     for i in range(n):
@@ -555,8 +633,9 @@ def _normal_matrix(d: np.ndarray, weights: np.ndarray, fixed: int) -> np.ndarray
             if v != 0.0:
                 for c in range(m):
                     a[r, c] += v * d[i, c]
-    if fixed >= 0:
-        a[fixed, fixed] = 1.0
+    for k in range(m):
+        if (fixed >> k) & 1:
+            a[k, k] = 1.0
     return a
 
 

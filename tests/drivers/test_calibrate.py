@@ -127,3 +127,36 @@ def test_calibrate_latency_without_turns_or_data_says_why(
     assert "too few observations" in capsys.readouterr().err
     assert main(["calibrate", "--latency", str(tmp_path / "missing.mcap")]) == 2
     assert main(["calibrate"]) == 2
+
+
+def test_calibrate_tilt_finds_a_tilted_sim_cameras_tilt_from_its_recording(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tileloc.sim.run import run_fast
+    from tileloc.sim.scenario import sim_config
+
+    # The simulator films with a camera leaning 1.2° (world.camera.*); the robot believes it straight.
+    world = ["world.camera.tilt_rad=0.021", "world.camera.tilt_axis_rad=-1.0"]
+    run = tmp_path / "run.mcap"
+    run_fast(sim_config("default", None, world, duration_s=30.0, seed=3), run, image_every=2)
+    assert main(["calibrate", "--tilt", str(run), "--json", "-q"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frames"] >= 400 and out["counts"]["mismatch"] == 0
+    ex = out["tilt_rad"] * math.cos(out["tilt_axis_rad"]) - 0.021 * math.cos(-1.0)
+    ey = out["tilt_rad"] * math.sin(out["tilt_axis_rad"]) - 0.021 * math.sin(-1.0)
+    assert math.hypot(ex, ey) <= out["tilt_tol_rad"] < math.radians(0.5)
+    # What it prints is what the config takes.
+    assert main(["calibrate", "--tilt", str(run), "-q"]) == 0
+    use = capsys.readouterr().out.splitlines()[-1]
+    assert use.startswith("use: --set camera.tilt_rad=") and "camera.tilt_tol_rad=" in use
+
+
+def test_calibrate_tilt_without_frames_says_why(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tileloc.runtime.recording import McapWriter
+
+    empty = tmp_path / "empty.mcap"
+    McapWriter(empty).close()
+    assert main(["calibrate", "--tilt", str(empty), "-q"]) == 1
+    assert "record longer, with images" in capsys.readouterr().err
+    assert main(["calibrate", "--tilt", str(tmp_path / "missing.mcap"), "-q"]) == 2
+    assert main(["calibrate", "--tilt", str(empty), "--latency", str(empty)]) == 2

@@ -117,3 +117,32 @@ def test_late_jittered_frames_inside_the_latency_tolerance_are_enclosed() -> Non
         ]
     )
     assert m["enclosure_rate"] == 1.0 and m["lost_fraction"] == 0.0
+
+
+def _fast_health(sets: list[str], seconds: float) -> tuple[dict[str, Any], Any]:
+    """The run's figures and the localizer's own health at its end (what the robot says)."""
+    log = ev.Log()
+    result = run_fast(sim_config("default", overrides=sets, duration_s=seconds), tap=log.tap)
+    return ev.metrics(log), result.health["localizer"]
+
+
+def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_a_mismatch() -> None:
+    # The world's camera leans 1.2°; a robot that knows it (camera.tilt_*, as `calibrate --tilt`
+    # prints) has narrower sets than one that fits the tilt in every frame, and both are enclosed.
+    # A robot calibrated upright while its camera leans is told so in every frame, never misled.
+    from tileloc.runtime.models import camera_tilt
+
+    floor = ["world.tiles.line_offset_m=0.001", "tiles.line_tol_m=0.0012"]
+    world = [*floor, "world.camera.tilt_rad=0.021", "world.camera.tilt_axis_rad=0.5"]
+    assert camera_tilt(sim_config("default", overrides=world)) is None  # unset: not calibrated
+    calibrated = [*world, "camera.tilt_rad=0.021", "camera.tilt_axis_rad=0.5", "camera.tilt_tol_rad=0.002"]
+    tilt = camera_tilt(sim_config("default", overrides=calibrated))
+    assert tilt is not None and (tilt.tilt_rad, tilt.axis_rad, tilt.tol_rad) == (0.021, 0.5, 0.002)
+    (free, free_h), (known, known_h) = _fast_health(world, 20.0), _fast_health(calibrated, 20.0)
+    assert free["enclosure_rate"] == known["enclosure_rate"] == 1.0
+    assert known["median_width_mm"] < free["median_width_mm"] - 0.5
+    assert free_h.detail["model_mismatch"] == known_h.detail["model_mismatch"] == 0.0
+    knocked, knocked_h = _fast_health([*world, "camera.tilt_tol_rad=0.002"], 30.0)
+    assert knocked["enclosure_rate"] == 1.0
+    assert knocked_h.status == "model_mismatch" and knocked_h.detail["model_mismatch"] > 0.9
+    assert "reason=tilt" in str(knocked_h.detail["model_mismatch_last"])

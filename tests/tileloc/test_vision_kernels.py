@@ -274,3 +274,30 @@ def test_robust_fit_ties_a_family_in_one_fold_band_to_the_other_scale() -> None:
     assert fit[2] == pytest.approx(truth["Y2"], abs=1e-9)
     assert fit[9] == pytest.approx(truth["a1"], abs=1e-9)  # the shared scale error
     assert fit[10] == 0.0 and fit[20] == 0.0  # family 2's own slot: unused
+
+
+def test_robust_fit_with_the_perspective_given_reports_its_response_and_what_the_frame_shows() -> None:
+    # A calibrated tilt (g given): the fit no longer spends blocks on the perspective, so its
+    # worst-case gain for line offsets falls to ~1 (tile-math.md, "Why 1.5").
+    p = 60.0
+    f1, f2 = _blocks_from_model(TRUTH, 16, p, seed=9)
+    free = K.robust_fit(f1, f2, p, 4, 12, 4, 4)
+    given = K.robust_fit(f1, f2, p, 4, 12, 4, 4, 0, 1, TRUTH["g1"], TRUTH["g2"])
+    assert given[0] == 0
+    assert free[23] == pytest.approx(TRUTH["g1"], abs=1e-12) and free[24] == pytest.approx(TRUTH["g2"], abs=1e-12)
+    assert given[1] == pytest.approx(TRUTH["Y1"], abs=1e-12) and given[2] == pytest.approx(TRUTH["Y2"], abs=1e-12)
+    assert 1.0 <= given[13] < free[13] - 0.1
+    # The responses ∂Y/∂g: a given g off by Δg moves Y1, Y2 and δ by them (Δg small enough that the
+    # misfit stays below the robust scale's floor, so the weights do not change).
+    dg = 1e-6
+    off1 = K.robust_fit(f1, f2, p, 4, 12, 4, 4, 0, 1, TRUTH["g1"] + dg, TRUTH["g2"])
+    off2 = K.robust_fit(f1, f2, p, 4, 12, 4, 4, 0, 1, TRUTH["g1"], TRUTH["g2"] + dg)
+    for slot, row in ((25, 1), (27, 2), (29, 3)):
+        assert (off1[row] - given[row]) / dg == pytest.approx(given[slot], rel=0.01, abs=1e-4)
+        assert (off2[row] - given[row]) / dg == pytest.approx(given[slot + 1], rel=0.01, abs=1e-4)
+    assert max(abs(given[25]), abs(given[26])) > 1.0  # blocks off the centre: a wrong g biases Y
+    # A given g that is wrong: the frame still shows its own (the free fit's g at the same weights),
+    # with standard errors from the residuals that g leaves, not from the misfit.
+    shown = K.robust_fit(f1, f2, p, 4, 12, 4, 4, 0, 1, 0.0, 0.0)
+    assert shown[23] == pytest.approx(TRUTH["g1"], rel=0.05) and shown[24] == pytest.approx(TRUTH["g2"], rel=0.05)
+    assert max(shown[31], shown[32]) < 0.05 * abs(TRUTH["g2"])
