@@ -169,6 +169,8 @@ class LocalizerNode(Node):
         self._stall_ns = int(STALL_PERIODS * 1e9 / config.odometry.rate_hz)
         self._timing = FrameTiming()
         self._mismatch_figure = ""
+        # Frames whose camera was not tilted as calibrated (the vision then fits the tilt itself).
+        self._tilt_off: deque[bool] = deque(maxlen=self.params.mismatch_window)
         self.realtime_priority = config.localizer.realtime_priority
 
     # -- start and persistence -------------------------------------------------------------------
@@ -412,6 +414,18 @@ class LocalizerNode(Node):
                         and any(w in k for w in ("mismatch", "scale", "tilt", "line_residual", "line_allowed"))
                     ]
                 )
+            if self.observer.tilt is not None:
+                off = bool(obs.quality.get("tilt_off", False))
+                self._tilt_off.append(off)
+                # A right calibration still falls back on ~1 % of frames (noise): only a camera that
+                # does so on most of the recent ones is worth a warning.
+                if off and sum(self._tilt_off) >= MISMATCH_STATUS_FRACTION * self._tilt_off.maxlen:
+                    self.ctx.log.warning(
+                        "tilt",
+                        "localizer: the camera is not tilted as calibrated (camera.tilt_*, tilt excess "
+                        f"{float(obs.quality['tilt_excess']):.2g} per tile): the vision fits the tilt in each "
+                        "frame (wider sets); check the mount and run `tileloc calibrate --tilt`",
+                    )
             self.ctx.publish(
                 "state/observation",
                 m.Observation.of(msg.stamp_ns, msg.stamp_ns, obs),
@@ -442,6 +456,8 @@ class LocalizerNode(Node):
         self.ctx.set_detail("model_mismatch", round(est.model_mismatch, 3))
         if self._mismatch_figure:
             self.ctx.set_detail("model_mismatch_last", self._mismatch_figure)
+        if self._tilt_off:
+            self.ctx.set_detail("tilt_off_calibration", round(sum(self._tilt_off) / len(self._tilt_off), 3))
         if est.compass_bias_rad is not None:
             self.ctx.set_detail("compass_bias_rad", round(est.compass_bias_rad, 4))
         self.ctx.set_detail("compass", "set aside" if est.compass_set_aside else "in use")

@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from tileloc.camera import CameraTilt
 from tileloc.geometry import canonicalize
 from tileloc.render import render
 from tileloc.robustness import (
@@ -98,20 +99,21 @@ def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> d
 
 def _measure(method: str, per_condition: int, seed: int, progress: Progress | None = None) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
-    observers: dict[CameraModel, TileObserver] = {}
+    observers: dict[tuple[CameraModel, CameraTilt | None], TileObserver] = {}
     rows: list[dict[str, Any]] = []
     times: list[float] = []
     for cond in ROBUSTNESS_CONDITIONS:
         for _ in range(per_condition):
             case = sample_case(cond, rng)
             img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
-            obs_ = observers.get(case.model_camera)
+            obs_ = observers.get((case.model_camera, case.model_tilt))
             if obs_ is None:
-                obs_ = observers[case.model_camera] = TileObserver(
+                obs_ = observers[(case.model_camera, case.model_tilt)] = TileObserver(
                     case.model_camera,
                     method=method,
                     line_tol_tiles=DEFAULT_LINE_TOL_TILES,
                     scale_tol=DEFAULT_SCALE_TOL,
+                    tilt=case.model_tilt,
                 )
                 obs_.observe(img)  # warm-up (first-call allocations are not the steady state)
             # Best of a few runs of the same frame: the machine may be shared, and contention only

@@ -125,7 +125,14 @@ def fast_figures(
     if loc is not None:
         # What the robot itself says about the model (health), beside what the truth says.
         figures["localizer_status"] = loc.status
-        for key in ("model_mismatch", "model_mismatch_last", "compass_bias_rad", "compass", "period_m"):
+        for key in (
+            "model_mismatch",
+            "model_mismatch_last",
+            "tilt_off_calibration",
+            "compass_bias_rad",
+            "compass",
+            "period_m",
+        ):
             if key in loc.detail:
                 figures[key] = loc.detail[key]
     return figures, result, scored

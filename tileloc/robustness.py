@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from tileloc.camera import CameraModel
+from tileloc.camera import CameraModel, CameraTilt
 from tileloc.floor import FloorSpec
 from tileloc.render import Effects, FloorModel, Pose, line_offsets_drawn
 
@@ -45,6 +45,8 @@ WORLD_CONDITIONS: tuple[str, ...] = (
     "scale_out",  # 7 to 15 % off: outside camera.scale_tol
     "line_off",  # one grout line 3 to 6 mm off the lattice: outside tiles.line_tol_m
     "texel_floor",  # a robot simulator's textured floor: 4-px texels, two widths, 256×384, 3 % scale
+    "tilt_calibrated",  # a laid floor, the camera tilted 0.5-3° and the observer told so within 0.1°
+    "tilt_knocked",  # the same, the camera 1-3° off the tilt the observer was told: it must fit its own
 )
 ROBUSTNESS_CONDITIONS: tuple[str, ...] = IDEAL_CONDITIONS + WORLD_CONDITIONS
 
@@ -56,6 +58,8 @@ _SIZE_TOL_M = 0.0001
 _LINE_TOL_M = 0.0005
 DEFAULT_LINE_TOL_TILES = _LINE_TOL_M / (_SIZE_M - _SIZE_TOL_M)
 DEFAULT_SCALE_TOL = 0.05
+# A calibrated camera's tilt tolerance (`tileloc calibrate --tilt` states ~0.1-0.25°).
+_TILT_TOL_RAD = math.radians(0.1)
 
 DEFAULT_CAMERA = CameraModel(width=640, height=480, px_per_tile=103.0)
 _DISTORTED = dict(fx=560.0, fy=560.0, dist=(-0.12, 0.03, 0.0, 0.0, 0.0))
@@ -72,6 +76,8 @@ class Case:
     render_camera: CameraModel
     model_camera: CameraModel
     extras: dict[str, float] = field(default_factory=dict)
+    #: The calibrated tilt the observer is given (TileObserver(tilt=...)); None: not calibrated.
+    model_tilt: CameraTilt | None = None
 
     @property
     def scale_ratio(self) -> float:
@@ -205,6 +211,19 @@ def sample_case(condition: str, rng: np.random.Generator, camera: CameraModel = 
             motion_blur_px=float(rng.uniform(0.0, 4.0)),
             jpeg_quality=int(rng.choice([40, 60, 90])),
         )
+    elif condition in ("tilt_calibrated", "tilt_knocked"):
+        floor, fx, render_cam, model_cam = _laid_floor(rng, camera, fx, ang)
+        tilt = math.radians(float(rng.uniform(0.5, 3.0)))
+        fx = replace(fx, tilt_rad=tilt, tilt_axis_rad=ang)
+        # The calibration's error: inside its tolerance (a disc of _TILT_TOL_RAD), or 1-3° off.
+        off = float(rng.uniform(0.0, 0.9)) * _TILT_TOL_RAD
+        if condition == "tilt_knocked":
+            off = math.radians(float(rng.uniform(1.0, 3.0)))
+        d = float(rng.uniform(0, 2 * math.pi))
+        vx = tilt * math.cos(ang) + off * math.cos(d)
+        vy = tilt * math.sin(ang) + off * math.sin(d)
+        model_tilt = CameraTilt(math.hypot(vx, vy), math.atan2(vy, vx), _TILT_TOL_RAD)
+        return Case(condition, pose, floor, fx, render_cam, model_cam, model_tilt=model_tilt)
     elif condition in _WORLD_CONDITIONS:
         floor, fx, render_cam, model_cam = _WORLD_CONDITIONS[condition](rng, camera, fx, ang)
     return Case(condition, pose, floor, fx, render_cam, model_cam)

@@ -154,6 +154,11 @@ _DEFAULT_SCALE_TOL = 0.05  # camera.scale_tol's default
 # tolerance, and the robust residual scales (plus a pixel floor) beyond what the line tolerance
 # allows a grout line's residual.
 _SCALE_K = 8.0
+# A frame falls back to fitting its own tilt when its perspective is this many standard errors
+# beyond the calibration's tolerance: far fewer than _SCALE_K, since a tilt off its calibration
+# biases y (a scale error does not), and a fall-back costs only a wider bound, never a dropped frame
+# (with a right calibration, |Δg| > 3 se in 2-D is ~1 % of frames).
+_TILT_K = 3.0
 _LINE_K = 8.0
 _LINE_FLOOR_PX = 0.5
 # Blocks (of ~_BANDS²) with a complete fold below which the frame is unreadable: per line family
@@ -557,6 +562,7 @@ class TileObserver:
         spread: float,
         shaded: float,
         tie: int = 0,
+        use_tilt: bool = True,
     ) -> tuple[Observation, float, float, tuple[float, float]] | None:
         """Weighted robust LS of the local phases of both families (tile units; q_n, q_t moments in tiles):
 
@@ -572,7 +578,8 @@ class TileObserver:
         frame): α measures the frame's own period, the true scale being ratio·px_per_tile/(1 + α).
         The configured scale is a prior for the fold and a check (`_mismatch`). `tie` 1 (2):
         family 1 (2) lies in one fold band and takes the other's scale error (one camera, square
-        pixels): α1 = α2, and no split between them is measured.
+        pixels): α1 = α2, and no split between them is measured. `use_tilt` False: fit the
+        perspective as without a calibrated tilt (the frame showed the calibration to be wrong).
         """
         # The grid frame's (q1, q2) in the image frame's tile units (u right, v down) is
         # a = M·q, M = [[sin θ0, −cos θ0], [−cos θ0, −sin θ0]] (the fold's resampling, step 2): an
@@ -581,7 +588,7 @@ class TileObserver:
         ct, st = math.cos(theta0), math.sin(theta0)
         g_known = 0
         gk1 = gk2 = 0.0
-        if self.tilt is not None:
+        if self.tilt is not None and use_tilt:
             tu, tv = self.tilt.perspective_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
             g_known, gk1, gk2 = 1, st * tu - ct * tv, -ct * tu - st * tv
         fit = kernels.robust_fit(
@@ -648,12 +655,21 @@ class TileObserver:
         quality["perspective_se"] = math.hypot(float(fit[31]), float(fit[32]))
         if g_known:
             # The calibrated tilt is a check too: a frame that shows a perspective further from it
-            # than its tolerance and _SCALE_K standard errors is a mismatch (the camera was knocked).
-            quality["tilt_excess"] = (
+            # than its tolerance and _TILT_K standard errors has a camera that is not as calibrated
+            # (knocked, remounted). Its view is then the uncalibrated fit's, whose bound holds for
+            # any tilt (a wider one), and it says so (quality["tilt_off"]): never the calibration's.
+            excess = (
                 math.hypot(pg1 - gk1, pg2 - gk2)
                 - self.tilt.perspective_tol_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
-                - _SCALE_K * float(quality["perspective_se"])
+                - _TILT_K * float(quality["perspective_se"])
             )
+            if excess > 0.0:
+                res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded, tie, use_tilt=False)
+                if res is not None:
+                    res[0].quality["tilt_off"] = True
+                    res[0].quality["tilt_excess"] = excess
+                return res
+            quality["tilt_excess"] = excess
         bound = self._bound((se1 * noise, se2 * noise, se3 * noise), (g1, g2, g3), measured, quality)
         if bound is not None and g_known:
             # The calibrated perspective is known to ± a disc of radius g_tol (any direction, so the
@@ -713,8 +729,6 @@ class TileObserver:
             reasons.append("lattice")
         if unmasked and abs(float(quality["scale_split"])) > float(quality["scale_split_allowed"]):
             reasons.append("scales")
-        if float(quality.get("tilt_excess", -1.0)) > 0.0:
-            reasons.append("tilt")
         quality["line_allowed_tiles"] = allowed
         quality["mismatch"] = bool(reasons)
         if reasons:

@@ -126,10 +126,9 @@ def _fast_health(sets: list[str], seconds: float) -> tuple[dict[str, Any], Any]:
     return ev.metrics(log), result.health["localizer"]
 
 
-def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_a_mismatch() -> None:
+def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_said_and_survived() -> None:
     # The world's camera leans 1.2°; a robot that knows it (camera.tilt_*, as `calibrate --tilt`
     # prints) has narrower sets than one that fits the tilt in every frame, and both are enclosed.
-    # A robot calibrated upright while its camera leans is told so in every frame, never misled.
     from tileloc.runtime.models import camera_tilt
 
     floor = ["world.tiles.line_offset_m=0.001", "tiles.line_tol_m=0.0012"]
@@ -142,7 +141,10 @@ def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_a_mismatch() 
     assert free["enclosure_rate"] == known["enclosure_rate"] == 1.0
     assert known["median_width_mm"] < free["median_width_mm"] - 0.5
     assert free_h.detail["model_mismatch"] == known_h.detail["model_mismatch"] == 0.0
-    knocked, knocked_h = _fast_health([*world, "camera.tilt_tol_rad=0.002"], 30.0)
-    assert knocked["enclosure_rate"] == 1.0
-    assert knocked_h.status == "model_mismatch" and knocked_h.detail["model_mismatch"] > 0.9
-    assert "reason=tilt" in str(knocked_h.detail["model_mismatch_last"])
+    # Calibrated upright while the camera leans 1.2° (knocked): every frame says so, and the vision
+    # fits the tilt itself as without a calibration, so the robot keeps a guaranteed, wider set.
+    knocked, knocked_h = _fast_health([*world, "camera.tilt_tol_rad=0.002"], 20.0)
+    assert knocked["enclosure_rate"] == 1.0 and knocked["lost_fraction"] == 0.0
+    assert knocked_h.detail["tilt_off_calibration"] > 0.9 and knocked_h.detail["model_mismatch"] == 0.0
+    assert knocked_h.status == "tracking"
+    assert knocked["median_width_mm"] == pytest.approx(free["median_width_mm"], rel=0.1)

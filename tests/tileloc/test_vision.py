@@ -129,19 +129,25 @@ def test_every_robustness_condition(condition: str) -> None:
 @pytest.mark.parametrize("condition", WORLD_CONDITIONS)
 def test_world_conditions_hold_the_bound_inside_the_tolerances_and_flag_only_outside(condition: str) -> None:
     rng = np.random.default_rng(200 + ROBUSTNESS_CONDITIONS.index(condition))
-    observers: dict[CameraModel, TileObserver] = {}
-    flagged = accepted = 0
+    observers: dict[tuple[CameraModel, object], TileObserver] = {}
+    flagged = accepted = tilt_off = 0
     for _ in range(8):
         case = sample_case(condition, rng)
         img = render(case.pose, case.render_camera, case.floor, case.effects, rng)
         observer = observers.setdefault(
-            case.model_camera,
-            TileObserver(case.model_camera, line_tol_tiles=DEFAULT_LINE_TOL_TILES, scale_tol=DEFAULT_SCALE_TOL),
+            (case.model_camera, case.model_tilt),
+            TileObserver(
+                case.model_camera,
+                line_tol_tiles=DEFAULT_LINE_TOL_TILES,
+                scale_tol=DEFAULT_SCALE_TOL,
+                tilt=case.model_tilt,
+            ),
         )
         obs = observer.observe(img)
         if obs is None:
             continue
         accepted += 1
+        tilt_off += bool(obs.quality.get("tilt_off", False))
         outside = case.outside_tolerances()
         if obs.quality["mismatch"]:
             flagged += 1
@@ -153,8 +159,14 @@ def test_world_conditions_hold_the_bound_inside_the_tolerances_and_flag_only_out
             continue
         e = component_errors(obs.y, canonicalize(case.pose))
         assert abs(e[0]) <= obs.bound[0] and abs(e[1]) <= obs.bound[1] and abs(e[2]) <= obs.bound[2]
-    if condition in ("laid_floor", "uneven_light", "scale_in"):
+    if condition in ("laid_floor", "uneven_light", "scale_in", "tilt_calibrated"):
         assert accepted >= 7 and flagged == 0  # inside the tolerances: read, and never flagged
+    if condition == "tilt_calibrated":
+        assert tilt_off <= 1  # a calibration inside its tolerance is used (noise: ~1 % fall back)
+    if condition == "tilt_knocked":
+        # A camera 1-3° off its calibration: the frames fit their own tilt (a noisy frame may not
+        # tell 1° from its tolerance; its bound then still held above), and none is dropped.
+        assert accepted >= 7 and flagged == 0 and tilt_off >= accepted - 1
     if condition == "scale_out":
         assert flagged == accepted > 0  # a camera 7-15 % off its configured scale: every frame says so
 

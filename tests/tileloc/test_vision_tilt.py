@@ -77,23 +77,26 @@ def test_a_calibrated_tilt_narrows_the_bound_and_the_bound_holds() -> None:
     assert float(np.median(ratios)) < 0.85
 
 
-def test_a_camera_tilted_off_its_calibration_is_flagged_never_silently_wrong() -> None:
-    # Calibrated at 1.4° but now leaning 1.5° further (knocked): outside its tolerance of 0.1°.
+def test_a_camera_tilted_off_its_calibration_says_so_and_falls_back_to_fitting_the_tilt() -> None:
+    # Calibrated at 1.4° but now leaning 1.5° further (knocked): outside its tolerance of 0.1°. The
+    # frame is then fitted as by an uncalibrated camera (its bound holds for any tilt), never with
+    # the calibration it contradicts.
     wrong = CameraTilt(TILT_RAD + math.radians(1.5), AXIS_RAD, math.radians(0.1))
     observer = TileObserver(CAM, line_tol_tiles=EPS, tilt=wrong)
-    flagged = 0
+    free = TileObserver(CAM, line_tol_tiles=EPS)
+    off = 0
     frames = _frames(12, seed=3)
     for pose, img in frames:
         obs = observer.observe(img)
-        if obs is None:
-            continue
-        if obs.quality["mismatch"]:
-            assert "tilt" in str(obs.quality["mismatch_reason"])
-            flagged += 1
-            continue
+        assert obs is not None
         e = _errors(obs, pose)
         assert all(abs(e[i]) <= obs.bound[i] for i in range(3))
-    assert flagged >= 0.5 * len(frames)
+        if obs.quality.get("tilt_off"):
+            off += 1
+            assert float(obs.quality["tilt_excess"]) > 0.0
+            assert obs.y == pytest.approx(free.observe(img).y, abs=2e-4)  # type: ignore[union-attr]
+            assert float(obs.quality["line_gain"]) > 1.3
+    assert off >= 0.9 * len(frames)
 
 
 def test_a_tilt_that_is_not_a_downward_cameras_is_refused() -> None:
