@@ -31,9 +31,9 @@ from tileloc.localizer import Estimate as CoreEstimate
 from tileloc.localizer import InputStatus, Localizer, metric_interval
 from tileloc.runtime import messages as m
 from tileloc.runtime.config import Config
-from tileloc.runtime.models import camera_model, camera_tilt, line_tol_m, localizer_params
+from tileloc.runtime.models import camera_model, camera_tilt, line_map, line_tol_m, localizer_params
 from tileloc.runtime.node import Context, Input, Node
-from tileloc.vision import TileObserver
+from tileloc.vision import PosePrior, TileObserver
 
 _INF = math.inf
 GYRO_FRESH_NS = 100_000_000  # a compass turn rate this close to an odometry stamp checks it for slip
@@ -136,6 +136,7 @@ class LocalizerNode(Node):
             line_tol_tiles=line_tol_m(config) / (t.size_m - t.size_tol_m),
             scale_tol=config.camera.scale_tol,
             tilt=camera_tilt(config),
+            lines=line_map(config),
         )
         self.state_path = Path(config.localizer.state_file) if config.localizer.state_file else None
         self._resumed = False
@@ -171,6 +172,8 @@ class LocalizerNode(Node):
         self._mismatch_figure = ""
         # Frames whose camera was not tilted as calibrated (the vision then fits the tilt itself).
         self._tilt_off: deque[bool] = deque(maxlen=self.params.mismatch_window)
+        # Frames whose lines were each corrected by the survey (tiles.survey), recent ones.
+        self._surveyed: deque[bool] = deque(maxlen=self.params.mismatch_window)
         self.realtime_priority = config.localizer.realtime_priority
 
     # -- start and persistence -------------------------------------------------------------------
@@ -392,7 +395,7 @@ class LocalizerNode(Node):
             self._publish(msg.stamp_ns)
             return
         try:
-            obs = self.observer.observe(pixels)
+            obs = self.observer.observe(pixels, self._prior(msg.stamp_ns))
         except (TypeError, ValueError) as exc:  # a frame of the wrong size for this camera model
             self.ctx.count("image_unusable")
             self.ctx.log.warning("image", f"localizer: unusable frame: {exc}")
@@ -414,6 +417,8 @@ class LocalizerNode(Node):
                         and any(w in k for w in ("mismatch", "scale", "tilt", "line_residual", "line_allowed"))
                     ]
                 )
+            if self.observer.lines is not None:
+                self._surveyed.append(bool(obs.quality.get("surveyed", False)))
             if self.observer.tilt is not None:
                 off = bool(obs.quality.get("tilt_off", False))
                 self._tilt_off.append(off)
@@ -445,6 +450,26 @@ class LocalizerNode(Node):
         if self._last_estimate_ns is None or stamp - self._last_estimate_ns >= period_ns:
             self._publish(0)
 
+    def _prior(self, stamp_ns: int) -> PosePrior | None:
+        """Where the robot certainly was while the frame stamped `stamp_ns` was exposed, for the
+        vision to name the surveyed lines it sees: the set's hull now (the state is at the latest
+        odometry, a few ms from the exposure), grown by the a-priori speed and turn-rate bounds over
+        the time between the two; None unless tracking."""
+        if self.observer.lines is None:
+            return None
+        est = self.loc.estimate()
+        if est.status != "tracking" or est.stamp_ns is None:
+            return None
+        est_ns, hull = est.stamp_ns, est.hull
+        p = self.params
+        t_lo = stamp_ns - (p.obs_latency_s + p.obs_latency_tol_s) * 1e9
+        t_hi = stamp_ns - (p.obs_latency_s - p.obs_latency_tol_s) * 1e9
+        dt_s = max(abs(est_ns - t_lo), abs(est_ns - t_hi)) / 1e9
+        (x1lo, x1hi), (x2lo, x2hi), (hlo, hhi) = hull
+        pos = 0.5 * max(x1hi - x1lo, x2hi - x2lo) + p.max_speed_m_s * dt_s / (p.tile_size_m - p.tile_size_tol_m)
+        heading = 0.5 * (hhi - hlo) + p.max_turn_rate_rad_s * dt_s
+        return PosePrior((0.5 * (x1lo + x1hi), 0.5 * (x2lo + x2hi), 0.5 * (hlo + hhi)), pos, heading)
+
     def _publish(self, image_stamp_ns: int) -> None:
         est = self.loc.estimate()
         stamp = est.stamp_ns if est.stamp_ns is not None else self.ctx.now_ns()
@@ -458,6 +483,8 @@ class LocalizerNode(Node):
             self.ctx.set_detail("model_mismatch_last", self._mismatch_figure)
         if self._tilt_off:
             self.ctx.set_detail("tilt_off_calibration", round(sum(self._tilt_off) / len(self._tilt_off), 3))
+        if self._surveyed:
+            self.ctx.set_detail("surveyed", round(sum(self._surveyed) / len(self._surveyed), 3))
         if est.compass_bias_rad is not None:
             self.ctx.set_detail("compass_bias_rad", round(est.compass_bias_rad, 4))
         self.ctx.set_detail("compass", "set aside" if est.compass_set_aside else "in use")

@@ -15,6 +15,7 @@ from tileloc.camera import CameraModel, CameraTilt
 from tileloc.control import ControlParams, Lissajous
 from tileloc.localizer import LocalizerParams
 from tileloc.runtime.config import Config, ConfigError
+from tileloc.survey import LineMap
 
 
 def camera_model(config: Config) -> CameraModel:
@@ -120,6 +121,8 @@ class SurveyFile:
     line_tol_m: float
     lines: tuple[tuple[int, int], tuple[int, int]]  # per axis, first and last surveyed line
     frames: int
+    # per axis: line index → (offset, bound), metres
+    offsets_m: tuple[dict[int, tuple[float, float]], dict[int, tuple[float, float]]] = ({}, {})
 
 
 def read_survey(path: str | Path) -> SurveyFile:
@@ -139,9 +142,17 @@ def read_survey(path: str | Path) -> SurveyFile:
         size_m = float(doc["size_m"])
         tol = float(doc["line_tol_m"])
         lines = []
+        offsets: list[dict[int, tuple[float, float]]] = []
         for name in SURVEY_AXES:
-            ks = [int(k) for k in doc["axes"][name]["lines"]]
+            ax = doc["axes"][name]
+            ks = [int(k) for k in ax["lines"]]
             lines.append((min(ks), max(ks)) if ks else (0, -1))
+            off, bnd = [float(v) for v in ax["offsets_m"]], [float(v) for v in ax["bounds_m"]]
+            if not len(off) == len(bnd) == len(ks):
+                raise ValueError(f"axis {name}: {len(ks)} lines, {len(off)} offsets, {len(bnd)} bounds")
+            if not all(math.isfinite(v) for v in off + bnd) or min(bnd, default=0.0) < 0.0:
+                raise ValueError(f"axis {name}: offsets and bounds must be finite, bounds ≥ 0")
+            offsets.append(dict(zip(ks, zip(off, bnd, strict=True), strict=True)))
         frames = int(doc["frames"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"tiles.survey: {path}: malformed ({exc!r})") from None
@@ -149,7 +160,33 @@ def read_survey(path: str | Path) -> SurveyFile:
         raise ConfigError(f"tiles.survey: {path}: line_tol_m {tol} or size_m {size_m} is not valid")
     if all(hi < lo for lo, hi in lines):
         raise ConfigError(f"tiles.survey: {path}: no line was surveyed")
-    return SurveyFile(str(p), size_m, tol, (lines[0], lines[1]), frames)
+    return SurveyFile(str(p), size_m, tol, (lines[0], lines[1]), frames, (offsets[0], offsets[1]))
+
+
+def line_map(config: Config) -> LineMap | None:
+    """The survey's lines for the vision to correct (`tiles.survey`), or None without a survey.
+    Lines it did not see keep the configured `tiles.line_tol_m`."""
+    t = config.tiles
+    if not t.survey:
+        return None
+    s = _checked_survey(config)
+    size = t.size_m
+    return LineMap(
+        lines=tuple(  # type: ignore[arg-type]
+            {k: (o / size, b / size) for k, (o, b) in ax.items()} for ax in s.offsets_m
+        ),
+        unsurveyed_tol_tiles=t.line_tol_m / (t.size_m - t.size_tol_m),
+    )
+
+
+def _checked_survey(config: Config) -> SurveyFile:
+    t = config.tiles
+    s = read_survey(t.survey)
+    if abs(s.size_m - t.size_m) > 1e-9:
+        raise ConfigError(
+            f"tiles.survey: {t.survey} was made for tiles.size_m={s.size_m}, this config has {t.size_m}"
+        )
+    return s
 
 
 def line_tol_m(config: Config) -> float:
@@ -158,9 +195,4 @@ def line_tol_m(config: Config) -> float:
     t = config.tiles
     if not t.survey:
         return t.line_tol_m
-    s = read_survey(t.survey)
-    if abs(s.size_m - t.size_m) > 1e-9:
-        raise ConfigError(
-            f"tiles.survey: {t.survey} was made for tiles.size_m={s.size_m}, this config has {t.size_m}"
-        )
-    return s.line_tol_m
+    return _checked_survey(config).line_tol_m

@@ -129,6 +129,7 @@ def fast_figures(
             "model_mismatch",
             "model_mismatch_last",
             "tilt_off_calibration",
+            "surveyed",
             "compass_bias_rad",
             "compass",
             "period_m",

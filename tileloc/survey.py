@@ -248,3 +248,24 @@ def survey(samples: list[LineSample]) -> FloorSurvey:
     """Both axes from the samples of every frame."""
     axes = tuple(solve_axis([s for s in samples if s.axis == axis]) for axis in (0, 1))
     return FloorSurvey(axes=(axes[0], axes[1]), frames=len({s.frame for s in samples}))
+
+
+@dataclass(frozen=True)
+class LineMap:
+    """What a survey says of each grout line, for the vision to correct the lines it sees.
+
+    `lines[axis]` maps a line index k (axis 0: the line x1 = k, 1: x2 = k, tiles of the floor's own
+    lattice) to (offset, bound) in tiles: the line lies at k + offset, to ± bound. Lines the survey
+    did not see are off by up to `unsurveyed_tol_tiles` (the configured line tolerance).
+    """
+
+    lines: tuple[dict[int, tuple[float, float]], dict[int, tuple[float, float]]]
+    unsurveyed_tol_tiles: float
+
+    def line(self, axis: int, k: int) -> tuple[float, float] | None:
+        """(offset, bound) of line k of `axis`, or None when the survey did not see it."""
+        return self.lines[axis].get(k)
+
+    @property
+    def max_offset_tiles(self) -> float:
+        return max((abs(o) for ax in self.lines for o, _ in ax.values()), default=0.0)

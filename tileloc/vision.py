@@ -34,6 +34,7 @@ import numpy as np
 from tileloc import vision_kernels as kernels
 from tileloc.camera import CameraModel, CameraTilt
 from tileloc.geometry import canonicalize, rot_quarter, wrap_half, wrap_pi
+from tileloc.survey import LineMap
 
 HALF_PI = math.pi / 2.0
 QUARTER_PI = math.pi / 4.0
@@ -196,6 +197,7 @@ class TileObserver:
         line_tol_tiles: float = 0.0,
         scale_tol: float = _DEFAULT_SCALE_TOL,
         tilt: CameraTilt | None = None,
+        lines: LineMap | None = None,
     ) -> None:
         """`line_tol_tiles`: how far a grout line may lie off the lattice, in tiles of the shortest
         period the model allows (tiles.line_tol_m / (tiles.size_m − tiles.size_tol_m)); it widens
@@ -203,7 +205,10 @@ class TileObserver:
         a mismatch. `scale_tol`: the relative uncertainty of camera.px_per_tile (camera.scale_tol);
         a frame measuring its scale outside it is a mismatch. `tilt`: the camera's calibrated tilt
         (`tileloc calibrate --tilt`); the fit then takes its perspective as known, within the
-        tilt's tolerance, instead of fitting it in every frame (tile-math.md, "Why 1.5"): None fits it."""
+        tilt's tolerance, instead of fitting it in every frame (tile-math.md, "Why 1.5"): None fits it.
+        `lines`: a survey of the floor's lines (`tiles.survey`): given a prior pose (`observe`), each
+        line the frame sees is corrected by its surveyed offset and the line tolerance becomes the
+        survey's bound for it."""
         if not isinstance(camera, CameraModel):
             raise TypeError(f"camera must be a CameraModel, got {type(camera).__name__}")
         if method not in self.METHODS:
@@ -222,6 +227,12 @@ class TileObserver:
         if tilt is not None and not isinstance(tilt, CameraTilt):
             raise TypeError(f"tilt must be a CameraTilt or None, got {type(tilt).__name__}")
         self.tilt = tilt
+        if lines is not None and not isinstance(lines, LineMap):
+            raise TypeError(f"lines must be a LineMap or None, got {type(lines).__name__}")
+        self.lines = lines
+        # The line tolerance of the frame being fitted: line_tol_tiles, or a surveyed frame's own.
+        self._eps = self.line_tol_tiles
+        self._prior: PosePrior | None = None
         # The scale the fold resamples at, relative to camera.px_per_tile: the last frame's
         # measurement (a camera's height changes slowly), so a camera a few % off its configured
         # scale folds at its own period and needs no second fold.
@@ -245,14 +256,22 @@ class TileObserver:
             )
 
     # ----------------------------------------------------------------------------------------------
-    def observe(self, gray: np.ndarray) -> Observation | None:
-        """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read."""
+    def observe(self, gray: np.ndarray, prior: PosePrior | None = None) -> Observation | None:
+        """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read.
+
+        `prior`: where the robot certainly was when the frame was exposed; with a survey (`lines`)
+        it names the lines the frame sees, so that each can be corrected by its surveyed offset.
+        """
         img = _check_image(gray, self.camera)
         if self.method == "hough":
             from tileloc.reference_vision import hough_observe  # the baseline, beside the others
 
             return hough_observe(self, img)
-        return self._observe_primary(img)
+        self._prior = prior if self.lines is not None else None
+        try:
+            return self._observe_primary(img)
+        finally:
+            self._prior = None
 
     def _working(self, img: np.ndarray) -> np.ndarray:
         if self._step > 1:
@@ -364,6 +383,10 @@ class TileObserver:
         res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
         if res is None:
             return None
+        if self._prior is not None and not res[0].quality["mismatch"]:
+            surveyed = self._refit_surveyed(rot, m, res, theta0, ratio, coherence, spread, shaded)
+            if surveyed is not None:
+                return surveyed[0], surveyed[1], surveyed[2]
         reason = str(res[0].quality.get("mismatch_reason", ""))
         if (
             "lattice" in reason
@@ -373,6 +396,23 @@ class TileObserver:
         ):
             res = self._refit_mid_tile(rot, res, theta0, ratio, coherence, spread, shaded)
         return res[0], res[1], res[2]
+
+    def _fold_mid_tile(
+        self, rot: np.ndarray, phases: tuple[float, float]
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """Both families folded with each band one period from mid-tile to mid-tile at a fit's
+        `phases` (one grout line in the middle of every band), and where the bands start (o1 rows,
+        o2 columns past the principal point, modulo P)."""
+        p = self._period
+        hr, wr = rot.shape
+        o1 = int(round(p * (0.5 - phases[0]))) % p
+        o2 = int(round(p * (0.5 - phases[1]))) % p
+        lay = _line_layout(hr, wr, p, o1, o2)
+        fam1, fam2 = kernels.fold_families(
+            rot, (hr - 1) // 2, (wr - 1) // 2, p, lay.row_fold1, lay.row_phase1, lay.row_tan2,
+            lay.col_tan1, lay.col_fold2, lay.col_phase2, lay.nf1, lay.nt1, lay.nf2, lay.nt2, lay.same,
+        )  # fmt: skip
+        return fam1, fam2, o1, o2
 
     def _refit_mid_tile(
         self,
@@ -397,17 +437,7 @@ class TileObserver:
         residual to show a cut band's bias). Without a fit there (too few whole bands, or a family
         in one band only), the first fit stands, less the lattice flags it alone raised.
         """
-        p = self._period
-        hr, wr = rot.shape
-        phases = first[3]
-        o1 = int(round(p * (0.5 - phases[0]))) % p
-        o2 = int(round(p * (0.5 - phases[1]))) % p
-        lines = _line_layout(hr, wr, p, o1, o2)
-        fam1, fam2 = kernels.fold_families(
-            rot, (hr - 1) // 2, (wr - 1) // 2, p, lines.row_fold1, lines.row_phase1, lines.row_tan2,
-            lines.col_tan1, lines.col_fold2, lines.col_phase2, lines.nf1, lines.nt1, lines.nf2, lines.nt2,
-            lines.same,
-        )  # fmt: skip
+        fam1, fam2, _o1, _o2 = self._fold_mid_tile(rot, first[3])
         # One whole band measures a family's phase but not its scale (its scale error and its
         # intercept are then all but the same unknown): that family takes the other's scale.
         n1, n2 = _fold_bands(fam1), _fold_bands(fam2)
@@ -429,6 +459,82 @@ class TileObserver:
             quality["mismatch"] = False
             quality.pop("mismatch_reason", None)
         return first
+
+    def _refit_surveyed(
+        self,
+        rot: np.ndarray,
+        m: np.ndarray,
+        first: tuple[Observation, float, float, tuple[float, float]],
+        theta0: float,
+        ratio: float,
+        coherence: float,
+        spread: float,
+        shaded: float,
+    ) -> tuple[Observation, float, float, tuple[float, float]] | None:
+        """The frame folded mid-tile to mid-tile (one line a band, in its middle), each band's
+        phases corrected by its line's surveyed offset, and fitted with the survey's bounds as the
+        line tolerance; None (the survey unused) when a band's line cannot be named for certain,
+        a family has fewer than _MIN_SURVEYED_BANDS whole bands, or the corrected fit is flagged.
+
+        A band's line is named from the prior: its centre (on the line) and the family's normal
+        are mapped to the floor through the camera model at the frame's measured scale and the
+        prior pose. The naming is certain while the prior's margin, across the band's distance from
+        the robot, stays below half a tile less the largest offset; a line off by +e along the floor
+        axis the normal points along (sign σ) moves the band's phase by −σ·e, which is undone.
+        """
+        prior, lines = self._prior, self.lines
+        assert prior is not None and lines is not None
+        p = self._period
+        hr, wr = rot.shape
+        rc, cc = (hr - 1) // 2, (wr - 1) // 2
+        fam1, fam2, o1, o2 = self._fold_mid_tile(rot, first[3])
+        if min(_fold_bands(fam1), _fold_bands(fam2)) < _MIN_SURVEYED_BANDS:
+            return None
+        measured = first[2]
+        pose, margin_pos, margin_heading = prior.pose, prior.pos_margin_tiles, prior.heading_margin_rad
+        limit = 0.5 - lines.max_offset_tiles - _NAMING_SLACK_TILES
+        eps = 0.0
+        cp, sp = math.cos(pose[2]), math.sin(pose[2])
+        for fam, arr, first_row, o in ((0, fam1, (np.arange(hr) - rc - o1) // p, o1), (1, fam2, (np.arange(wr) - cc - o2) // p, o2)):
+            b0 = int(first_row.min())
+            for band in range(arr.shape[1]):
+                if not np.any(arr[1, band] > 0):
+                    continue  # no block of this band is fitted
+                centre = o + (band + b0) * p + 0.5 * p  # rot px from the principal point, on the line
+                # Two points on the band's normal, rot frame (column, row) → working px → ideal px.
+                pts = [(cc, rc + centre), (cc, rc + centre + 1.0)] if fam == 0 else [(cc + centre, rc), (cc + centre + 1.0, rc)]
+                world = []
+                for col, row in pts:
+                    u = (m[0, 0] * col + m[0, 1] * row + m[0, 2]) * self._step + (self._step - 1) / 2.0
+                    v = (m[1, 0] * col + m[1, 1] * row + m[1, 2]) * self._step + (self._step - 1) / 2.0
+                    c1, c2 = self.camera.ideal_px_to_camera(np.array(u), np.array(v))
+                    a1, a2 = self.camera.camera_to_robot(c1 / measured, c2 / measured)
+                    a1, a2 = float(a1), float(a2)
+                    world.append((pose[0] + cp * a1 - sp * a2, pose[1] + sp * a1 + cp * a2, math.hypot(a1, a2)))
+                d = (world[1][0] - world[0][0], world[1][1] - world[0][1])
+                axis = 0 if abs(d[0]) >= abs(d[1]) else 1
+                if abs(d[axis]) < 0.9 * math.hypot(*d):
+                    return None  # the normal is not along a floor axis: the prior's heading is wrong
+                if margin_pos + margin_heading * world[0][2] > limit:
+                    return None
+                k = int(round(world[0][axis]))
+                known = lines.line(axis, k)
+                if known is None:
+                    eps = max(eps, lines.unsurveyed_tol_tiles)
+                    continue
+                offset, bound = known
+                arr[0, band] += offset if d[axis] > 0.0 else -offset
+                eps = max(eps, bound)
+        self._eps = eps
+        try:
+            res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded)
+        finally:
+            self._eps = self.line_tol_tiles
+        if res is None or res[0].quality["mismatch"] or abs(res[0].y[2] - first[0].y[2]) >= QUARTER_PI:
+            return None
+        res[0].quality["surveyed"] = True
+        res[0].quality["line_tol_tiles"] = eps
+        return res
 
     def _mask_shading_edges(self, work: np.ndarray) -> np.ndarray:
         """The log image of the working frame, NaN along a sharp change of illumination.
@@ -645,7 +751,7 @@ class TileObserver:
             # offsets (a line off the lattice in a view of two or three is a scale change to its
             # family's fit, and no residual shows it).
             "scale_split": a1 - a2,
-            "scale_split_allowed": self.line_tol_tiles * (ga1 + ga2)
+            "scale_split_allowed": self._eps * (ga1 + ga2)
             + _SCALE_K * math.sqrt(sa1 * sa1 + sa2 * sa2),
         }
         quality["noise_factor"] = noise
@@ -695,7 +801,7 @@ class TileObserver:
         band's mean (a band holds one line each, so a line's offset is not in it), and never above
         σ²: with no line tolerance, or residuals beyond what it explains, the bound is the fit's.
         """
-        eps = self.line_tol_tiles
+        eps = self._eps
         if eps <= 0.0 or not sigma2 > 0.0:
             return 1.0
         dof = max(n_blocks - 7, 1)
@@ -717,7 +823,7 @@ class TileObserver:
         s0 = self.camera.px_per_tile
         ratio = float(quality["scale_ratio"])
         excess = abs(ratio - 1.0) - self.scale_tol - _SCALE_K * float(quality["scale_se"])
-        eps = self.line_tol_tiles
+        eps = self._eps
         allowed = eps * (1.0 + float(quality["line_gain"])) + _LINE_K * residual + _LINE_FLOOR_PX / (ratio * s0)
         reasons = []
         if excess > 0.0:
@@ -781,10 +887,29 @@ class TileObserver:
         b3 = k3 * se[2] + math.radians(_BOUND_FLOOR_DEG) * self.bound_scale
         if max(b1, b2) > _MAX_BOUND_TILES or b3 > math.radians(_MAX_BOUND_DEG):
             return None  # too uncertain to be useful: call the frame unreadable
-        eps = self.line_tol_tiles
+        eps = self._eps
         b1, b2, b3 = b1 + gains[0] * eps, b2 + gains[1] * eps, b3 + gains[2] * eps
         quality["bound_px"] = max(b1, b2) * self.camera.px_per_tile
         return (b1, b2, b3)
+
+
+# What the naming of a band's line leaves aside for the frame's own error (the measured scale and
+# the fit's phase, a few hundredths of a tile at the view's edge), tiles.
+_NAMING_SLACK_TILES = 0.05
+# Whole bands a family needs for the surveyed fit. Fewer than _MIN_FOLD_BANDS is enough here: that
+# limit guards against bands that cut a line, and a mid-tile band never does; with three, a line
+# moved since the survey leaves no residual, which is what the survey's bound is for.
+_MIN_SURVEYED_BANDS = 3
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """Where the robot certainly was when a frame was exposed: pose (tiles, tiles, rad) within
+    ± pos_margin_tiles in position and ± heading_margin_rad in heading."""
+
+    pose: tuple[float, float, float]
+    pos_margin_tiles: float
+    heading_margin_rad: float
 
 
 # Fold bands whose mean block amplitudes differ by this factor hold lines of different widths

@@ -91,3 +91,34 @@ def test_json_output_and_bad_inputs(
     other.write_text(yaml.safe_dump(doc))
     with pytest.raises(ConfigError, match="size_m=0.2"):
         line_tol_m(load_config(None, [f"tiles.survey={other}"]))
+
+
+def test_a_run_with_the_survey_corrects_each_line_and_narrows_the_set(surveyed: tuple[Path, Path]) -> None:
+    # The localizer names each line a frame sees from its own tracking set, and the vision takes the
+    # surveyed offsets off: the same floor, the same path, a narrower set, still enclosing the truth.
+    from tileloc.sim import eval as ev
+
+    _, out = surveyed
+
+    def run(sets: list[str]) -> tuple[dict[str, object], dict[str, object]]:
+        log = ev.Log()
+        result = run_fast(sim_config("default", None, sets, duration_s=20.0, seed=1), tap=log.tap)
+        return ev.metrics(log), result.health["localizer"].detail
+
+    plain, _ = run(WORLD)
+    corrected, detail = run([*WORLD, f"tiles.survey={out}"])
+    assert plain["enclosure_rate"] == corrected["enclosure_rate"] == 1.0
+    assert float(detail["surveyed"]) > 0.8  # type: ignore[arg-type]
+    assert float(corrected["median_width_mm"]) < float(plain["median_width_mm"]) - 1.5  # type: ignore[arg-type]
+
+
+def test_a_survey_whose_lines_and_offsets_do_not_match_is_refused(
+    surveyed: tuple[Path, Path], tmp_path: Path
+) -> None:
+    _, out = surveyed
+    doc = yaml.safe_load(out.read_text())
+    doc["axes"]["x1"]["offsets_m"] = doc["axes"]["x1"]["offsets_m"][:-1]
+    short = tmp_path / "short.yaml"
+    short.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="axis x1: .* lines, .* offsets"):
+        read_survey(short)
