@@ -53,6 +53,18 @@ def outside_model(config: Config) -> list[str]:
             f"frames arrive {lat * 1e3:.3g} ± {jit * 1e3:.3g} ms after exposure, outside camera.latency_s="
             f"{c.latency_s} ± camera.latency_tol_s={c.latency_tol_s}"
         )
+    if c.tilt_tol_rad is not None:
+        wc = world.camera
+        off = math.hypot(
+            wc.tilt_rad * math.cos(wc.tilt_axis_rad) - c.tilt_rad * math.cos(c.tilt_axis_rad),
+            wc.tilt_rad * math.sin(wc.tilt_axis_rad) - c.tilt_rad * math.sin(c.tilt_axis_rad),
+        )
+        if off > c.tilt_tol_rad:
+            notes.append(
+                f"the world camera's tilt is {math.degrees(off):.3g}° off the calibrated camera.tilt_*, "
+                f"beyond camera.tilt_tol_rad={c.tilt_tol_rad}: the vision fits the tilt in each frame "
+                "instead (health tilt_off_calibration)"
+            )
     b = config.compass
     if abs(b.bias_rad) + 3 * b.noise_std_rad > b.bound_rad and abs(b.bias_rad) < math.pi / 4:
         notes.append(

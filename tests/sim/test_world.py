@@ -143,7 +143,10 @@ def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_said_and_surv
     assert free_h.detail["model_mismatch"] == known_h.detail["model_mismatch"] == 0.0
     # Calibrated upright while the camera leans 1.2° (knocked): every frame says so, and the vision
     # fits the tilt itself as without a calibration, so the robot keeps a guaranteed, wider set.
-    knocked, knocked_h = _fast_health([*world, "camera.tilt_tol_rad=0.002"], 20.0)
+    assert not [n for n in outside_model(sim_config("default", overrides=calibrated)) if "tilt" in n]
+    knocked_config = [*world, "camera.tilt_tol_rad=0.002"]
+    assert any("tilt" in n for n in outside_model(sim_config("default", overrides=knocked_config)))
+    knocked, knocked_h = _fast_health(knocked_config, 20.0)
     assert knocked["enclosure_rate"] == 1.0 and knocked["lost_fraction"] == 0.0
     assert knocked_h.detail["tilt_off_calibration"] > 0.9 and knocked_h.detail["model_mismatch"] == 0.0
     assert knocked_h.status == "tracking"
