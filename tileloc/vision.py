@@ -6,6 +6,10 @@ Public interface::
     obs = TileObserver(cam).observe(gray)      # gray: HxW uint8; None if the frame is unreadable
     obs.y, obs.bound, obs.quality
 
+    # A calibrated tilt (`tileloc calibrate --tilt`) and a survey of the floor's lines
+    # (`tileloc survey`); the prior names the surveyed lines the frame sees:
+    TileObserver(cam, tilt=CameraTilt(0.012, 0.4, 0.002), lines=line_map).observe(gray, PosePrior(...))
+
 The camera model says which point of the robot frame R each pixel sees:
 1. lens: a distorted pixel (u, v) → ideal pinhole pixel (u', v'), OpenCV model (k1, k2, p1, p2[, k3]);
    identity when `dist` is None;
