@@ -499,14 +499,17 @@ class TileObserver:
         limit = 0.5 - lines.max_offset_tiles - _NAMING_SLACK_TILES
         eps = 0.0
         cp, sp = math.cos(pose[2]), math.sin(pose[2])
-        for fam, arr, first_row, o in ((0, fam1, (np.arange(hr) - rc - o1) // p, o1), (1, fam2, (np.arange(wr) - cc - o2) // p, o2)):
-            b0 = int(first_row.min())
+        for fam, arr, c0, o in ((0, fam1, rc, o1), (1, fam2, cc, o2)):
+            b0 = (-c0 - o) // p  # the first band's index in _line_layout, before it counts from 0
             for band in range(arr.shape[1]):
                 if not np.any(arr[1, band] > 0):
                     continue  # no block of this band is fitted
                 centre = o + (band + b0) * p + 0.5 * p  # rot px from the principal point, on the line
                 # Two points on the band's normal, rot frame (column, row) → working px → ideal px.
-                pts = [(cc, rc + centre), (cc, rc + centre + 1.0)] if fam == 0 else [(cc + centre, rc), (cc + centre + 1.0, rc)]
+                if fam == 0:
+                    pts = ((cc, rc + centre), (cc, rc + centre + 1.0))
+                else:
+                    pts = ((cc + centre, rc), (cc + centre + 1.0, rc))
                 world = []
                 for col, row in pts:
                     u = (m[0, 0] * col + m[0, 1] * row + m[0, 2]) * self._step + (self._step - 1) / 2.0
@@ -514,7 +517,8 @@ class TileObserver:
                     c1, c2 = self.camera.ideal_px_to_camera(np.array(u), np.array(v))
                     a1, a2 = self.camera.camera_to_robot(c1 / measured, c2 / measured)
                     a1, a2 = float(a1), float(a2)
-                    world.append((pose[0] + cp * a1 - sp * a2, pose[1] + sp * a1 + cp * a2, math.hypot(a1, a2)))
+                    w = (pose[0] + cp * a1 - sp * a2, pose[1] + sp * a1 + cp * a2, math.hypot(a1, a2))
+                    world.append(w)
                 d = (world[1][0] - world[0][0], world[1][1] - world[0][1])
                 axis = 0 if abs(d[0]) >= abs(d[1]) else 1
                 if abs(d[axis]) < 0.9 * math.hypot(*d):
@@ -697,10 +701,12 @@ class TileObserver:
         # with g = M·t in the grid frame.
         ct, st = math.cos(theta0), math.sin(theta0)
         g_known = 0
-        gk1 = gk2 = 0.0
+        gk1 = gk2 = g_tol = 0.0
         if self.tilt is not None and use_tilt:
-            tu, tv = self.tilt.perspective_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
+            s_px, f_px = ratio * self.camera.px_per_tile, self.camera.focal_px[0]
+            tu, tv = self.tilt.perspective_per_tile(s_px, f_px)
             g_known, gk1, gk2 = 1, st * tu - ct * tv, -ct * tu - st * tv
+            g_tol = self.tilt.perspective_tol_per_tile(s_px, f_px)
         fit = kernels.robust_fit(
             fam1.reshape(8, -1),
             fam2.reshape(8, -1),
@@ -768,11 +774,7 @@ class TileObserver:
             # than its tolerance and _TILT_K standard errors has a camera that is not as calibrated
             # (knocked, remounted). Its view is then the uncalibrated fit's, whose bound holds for
             # any tilt (a wider one), and it says so (quality["tilt_off"]): never the calibration's.
-            excess = (
-                math.hypot(pg1 - gk1, pg2 - gk2)
-                - self.tilt.perspective_tol_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
-                - _TILT_K * float(quality["perspective_se"])
-            )
+            excess = math.hypot(pg1 - gk1, pg2 - gk2) - g_tol - _TILT_K * float(quality["perspective_se"])
             if excess > 0.0:
                 res = self._fit(fam1, fam2, theta0, ratio, coherence, spread, shaded, tie, use_tilt=False)
                 if res is not None:
@@ -784,7 +786,6 @@ class TileObserver:
         if bound is not None and g_known:
             # The calibrated perspective is known to ± a disc of radius g_tol (any direction, so the
             # grid's rotation does not change it): it moves y by at most |∂y/∂g|·g_tol.
-            g_tol = self.tilt.perspective_tol_per_tile(ratio * self.camera.px_per_tile, self.camera.focal_px[0])
             bias = tuple(math.hypot(float(fit[25 + 2 * r]), float(fit[26 + 2 * r])) * g_tol for r in range(3))
             bound = (bound[0] + bias[0], bound[1] + bias[1], bound[2] + bias[2])
             quality["tilt_bias_tiles"] = max(bias[0], bias[1])

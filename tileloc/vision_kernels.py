@@ -479,14 +479,25 @@ def robust_fit(
     out[10] = sol[3]
     out[11] = math.sqrt(max(inv[1, 1] * sigma2, 0.0))
     out[12] = math.sqrt(max(inv[3, 3] * sigma2, 0.0))
-    for slot, r in ((13, 0), (14, 2), (15, 4), (19, 1), (20, 3)):
+    # Each estimate's coefficients c_i on the block phases: G = Σ|c_i| and, with g given, its
+    # response to g, h = Σ c_i·∂φ_i/∂g (the given g's terms were taken off the phases, so a given g
+    # too large by Δg moves the estimate by −h·Δg).
+    for slot, r, h_slot in ((13, 0, 25), (14, 2, 27), (15, 4, 29), (19, 1, -1), (20, 3, -1)):
         g = 0.0
+        h1 = 0.0
+        h2 = 0.0
         for i in range(n):
             acc = 0.0
             for k in range(7):
                 acc += inv[r, k] * d[i, k]
-            g += abs(acc * weights[i])
+            acc *= weights[i]
+            g += abs(acc)
+            h1 += acc * dg[i, 0]
+            h2 += acc * dg[i, 1]
         out[slot] = g
+        if g_known and h_slot >= 0:
+            out[h_slot] = -h1
+            out[h_slot + 1] = -h2
     if g_known:
         # What perspective the residuals still hold (the free fit's g less the given one, at these
         # weights, Frisch–Waugh): with the residuals orthogonal to the fitted columns, Δg solves
@@ -526,19 +537,6 @@ def robust_fit(
             out[24] = g2_known
             out[31] = math.inf
             out[32] = math.inf
-        for slot, r in ((25, 0), (27, 2), (29, 4)):
-            h1 = 0.0
-            h2 = 0.0
-            for i in range(n):
-                acc = 0.0
-                for k in range(7):
-                    acc += inv[r, k] * d[i, k]
-                acc *= weights[i]
-                h1 += acc * dg[i, 0]
-                h2 += acc * dg[i, 1]
-            # The given g's terms were taken off the phases: a given g too large by Δg moves Y by −h·Δg.
-            out[slot] = -h1
-            out[slot + 1] = -h2
     else:
         out[23] = sol[5]
         out[24] = sol[6]
