@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from tileloc.camera import CameraTilt
 from tileloc.runtime.config import Config, world_config
 
 
@@ -54,11 +55,8 @@ def outside_model(config: Config) -> list[str]:
             f"{c.latency_s} ± camera.latency_tol_s={c.latency_tol_s}"
         )
     if c.tilt_tol_rad is not None:
-        wc = world.camera
-        off = math.hypot(
-            wc.tilt_rad * math.cos(wc.tilt_axis_rad) - c.tilt_rad * math.cos(c.tilt_axis_rad),
-            wc.tilt_rad * math.sin(wc.tilt_axis_rad) - c.tilt_rad * math.sin(c.tilt_axis_rad),
-        )
+        world_tilt, believed = (CameraTilt(t.tilt_rad, t.tilt_axis_rad) for t in (world.camera, c))
+        off = math.dist(world_tilt.vector_rad, believed.vector_rad)
         if off > c.tilt_tol_rad:
             notes.append(
                 f"the world camera's tilt is {math.degrees(off):.3g}° off the calibrated camera.tilt_*, "

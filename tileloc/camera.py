@@ -185,6 +185,17 @@ class CameraTilt:
         if abs(self.tilt_rad) >= 0.2:
             raise ValueError(f"camera tilt {self.tilt_rad} rad is not a downward camera's (|tilt| < 0.2)")
 
+    @property
+    def vector_rad(self) -> tuple[float, float]:
+        """The tilt as a vector, tilt_rad·(cos axis, sin axis): tilts compare by its distance."""
+        return self.tilt_rad * math.cos(self.axis_rad), self.tilt_rad * math.sin(self.axis_rad)
+
+    @staticmethod
+    def from_vector(vx_rad: float, vy_rad: float, tol_rad: float = 0.0) -> CameraTilt:
+        """The tilt whose vector_rad is (vx, vy)."""
+        k = math.hypot(vx_rad, vy_rad)
+        return CameraTilt(tilt_rad=k, axis_rad=math.atan2(vy_rad, vx_rad) if k > 0 else 0.0, tol_rad=tol_rad)
+
     def perspective_per_tile(self, px_per_tile: float, focal_px: float) -> tuple[float, float]:
         """t = (t_u, t_v), per tile of the image frame, for a camera s px per tile, f px focal."""
         k = self.tilt_rad * px_per_tile / focal_px
@@ -199,5 +210,5 @@ class CameraTilt:
         t_u: float, t_v: float, px_per_tile: float, focal_px: float, tol_rad: float
     ) -> CameraTilt:
         """The tilt whose perspective is (t_u, t_v) per tile: perspective_per_tile's inverse."""
-        k = math.hypot(t_u, t_v) * focal_px / px_per_tile
-        return CameraTilt(tilt_rad=k, axis_rad=math.atan2(-t_u, t_v) if k > 0 else 0.0, tol_rad=tol_rad)
+        k = focal_px / px_per_tile
+        return CameraTilt.from_vector(t_v * k, -t_u * k, tol_rad)

@@ -220,9 +220,8 @@ def sample_case(condition: str, rng: np.random.Generator, camera: CameraModel = 
         if condition == "tilt_knocked":
             off = math.radians(float(rng.uniform(1.0, 3.0)))
         d = float(rng.uniform(0, 2 * math.pi))
-        vx = tilt * math.cos(ang) + off * math.cos(d)
-        vy = tilt * math.sin(ang) + off * math.sin(d)
-        model_tilt = CameraTilt(math.hypot(vx, vy), math.atan2(vy, vx), _TILT_TOL_RAD)
+        vx, vy = CameraTilt(tilt, ang).vector_rad
+        model_tilt = CameraTilt.from_vector(vx + off * math.cos(d), vy + off * math.sin(d), _TILT_TOL_RAD)
         return Case(condition, pose, floor, fx, render_cam, model_cam, model_tilt=model_tilt)
     elif condition in _WORLD_CONDITIONS:
         floor, fx, render_cam, model_cam = _WORLD_CONDITIONS[condition](rng, camera, fx, ang)

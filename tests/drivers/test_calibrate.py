@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tileloc.camera import CameraModel
+from tileloc.camera import CameraModel, CameraTilt
 from tileloc.render import Effects, FloorModel, render
 from tileloc.runtime.cli import main
 
@@ -142,9 +142,8 @@ def test_calibrate_tilt_finds_a_tilted_sim_cameras_tilt_from_its_recording(
     assert main(["calibrate", "--tilt", str(run), "--json", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["frames"] >= 400 and out["counts"]["mismatch"] == 0
-    ex = out["tilt_rad"] * math.cos(out["tilt_axis_rad"]) - 0.021 * math.cos(-1.0)
-    ey = out["tilt_rad"] * math.sin(out["tilt_axis_rad"]) - 0.021 * math.sin(-1.0)
-    assert math.hypot(ex, ey) <= out["tilt_tol_rad"] < math.radians(0.5)
+    found = CameraTilt(out["tilt_rad"], out["tilt_axis_rad"]).vector_rad
+    assert math.dist(found, CameraTilt(0.021, -1.0).vector_rad) <= out["tilt_tol_rad"] < math.radians(0.5)
     # What it prints is what the config takes.
     assert main(["calibrate", "--tilt", str(run), "-q"]) == 0
     use = capsys.readouterr().out.splitlines()[-1]

@@ -26,7 +26,6 @@ def _frames(tilt: CameraTilt, n: int, rng: np.random.Generator, run: int) -> tup
 
 def test_the_tolerance_covers_the_true_tilt_however_strongly_neighbouring_frames_correlate() -> None:
     true = CameraTilt(math.radians(1.1), 2.2)
-    ux, uy = true.tilt_rad * -math.sin(true.axis_rad), true.tilt_rad * math.cos(true.axis_rad)
     rng = np.random.default_rng(0)
     missed, naive_missed = 0, 0
     for _ in range(200):
@@ -34,7 +33,7 @@ def test_the_tolerance_covers_the_true_tilt_however_strongly_neighbouring_frames
         fit = estimate_tilt(tu, tv, s, F_PX)
         assert fit is not None and fit.n == 600
         t = fit.tilt
-        err = math.hypot(t.tilt_rad * -math.sin(t.axis_rad) - ux, t.tilt_rad * math.cos(t.axis_rad) - uy)
+        err = math.dist(t.vector_rad, true.vector_rad)
         missed += err > t.tol_rad
         # What a tolerance from the frames' own spread (as if independent) would have said.
         naive_missed += err > 5.0 * fit.frame_rms_rad / math.sqrt(fit.n)
