@@ -134,9 +134,10 @@ def test_a_calibrated_tilt_narrows_the_set_and_a_knocked_camera_is_said_and_surv
     floor = ["world.tiles.line_offset_m=0.001", "tiles.line_tol_m=0.0012"]
     world = [*floor, "world.camera.tilt_rad=0.021", "world.camera.tilt_axis_rad=0.5"]
     assert camera_tilt(sim_config("default", overrides=world)) is None  # unset: not calibrated
-    calibrated = [*world, "camera.tilt_rad=0.021", "camera.tilt_axis_rad=0.5", "camera.tilt_tol_rad=0.002"]
+    # The calibration is 0.0015 rad off the world's tilt, inside its tolerance of 0.002.
+    calibrated = [*world, "camera.tilt_rad=0.0225", "camera.tilt_axis_rad=0.5", "camera.tilt_tol_rad=0.002"]
     tilt = camera_tilt(sim_config("default", overrides=calibrated))
-    assert tilt is not None and (tilt.tilt_rad, tilt.axis_rad, tilt.tol_rad) == (0.021, 0.5, 0.002)
+    assert tilt is not None and (tilt.tilt_rad, tilt.axis_rad, tilt.tol_rad) == (0.0225, 0.5, 0.002)
     (free, free_h), (known, known_h) = _fast_health(world, 20.0), _fast_health(calibrated, 20.0)
     assert free["enclosure_rate"] == known["enclosure_rate"] == 1.0
     assert known["median_width_mm"] < free["median_width_mm"] - 0.5

@@ -24,13 +24,18 @@ FLOOR = FloorSpec(size_m=SIZE_M, grout_m=0.005, texture="marble", line_offset_m=
 
 
 def _survey(floor: object, bound: float = BOUND, skip: int | None = None) -> LineMap:
-    """The floor's true line offsets as a survey would give them (within `bound`); line `skip` of
-    axis 0 unsurveyed."""
+    """The floor's line offsets as a survey would give them: each off the truth by up to 0.9 of
+    its `bound` (seeded); line `skip` of axis 0 unsurveyed."""
+    rng = np.random.default_rng(12)
     maps = []
     for axis in (0, 1):
         off = line_offsets_drawn(floor, axis)  # type: ignore[arg-type]
         maps.append(
-            {k: (float(off[k % off.size]), bound) for k in range(-40, 41) if not (axis == 0 and k == skip)}
+            {
+                k: (float(off[k % off.size]) + float(rng.uniform(-0.9, 0.9)) * bound, bound)
+                for k in range(-40, 41)
+                if not (axis == 0 and k == skip)
+            }
         )
     return LineMap(lines=(maps[0], maps[1]), unsurveyed_tol_tiles=EPS)
 

@@ -55,15 +55,20 @@ def test_the_frames_perspective_gives_the_tilt_the_renderer_gave_the_camera() ->
     fit = estimate_tilt(np.array(tu), np.array(tv), np.array(s), CAM.focal_px[0])
     assert fit is not None and fit.n == MIN_FRAMES + 10
     found = fit.tilt
-    dx = found.tilt_rad * math.cos(found.axis_rad) - TILT_RAD * math.cos(AXIS_RAD)
-    dy = found.tilt_rad * math.sin(found.axis_rad) - TILT_RAD * math.sin(AXIS_RAD)
-    assert math.hypot(dx, dy) <= found.tol_rad < math.radians(0.3)
+    assert (
+        math.dist(found.vector_rad, CameraTilt(TILT_RAD, AXIS_RAD).vector_rad)
+        <= found.tol_rad
+        < math.radians(0.3)
+    )
     assert fit.frame_rms_rad > 2 * fit.se_rad  # many frames know it far better than one
 
 
 def test_a_calibrated_tilt_narrows_the_bound_and_the_bound_holds() -> None:
     free = TileObserver(CAM, line_tol_tiles=EPS)
-    known = TileObserver(CAM, line_tol_tiles=EPS, tilt=CameraTilt(TILT_RAD, AXIS_RAD, math.radians(0.1)))
+    # Calibrated 0.08° off the camera's true tilt, inside the calibration's tolerance of 0.1°.
+    vx, vy = CameraTilt(TILT_RAD, AXIS_RAD).vector_rad
+    calibrated = CameraTilt.from_vector(vx + math.radians(0.08), vy, math.radians(0.1))
+    known = TileObserver(CAM, line_tol_tiles=EPS, tilt=calibrated)
     ratios = []
     for pose, img in _frames(12, seed=2):
         a, b = free.observe(img), known.observe(img)
