@@ -20,7 +20,7 @@ import numpy as np
 from tileloc.camera import CameraTilt
 
 #: Batches of consecutive frames, and the standard errors of their mean the tolerance allows:
-#: 5 covers Student's t at 99.9 % for 9 degrees of freedom (4.3 two-sided at 99.9 %, ~4.8 at 99.95 %).
+#: 5 is beyond Student's t for 9 degrees of freedom at 99.9 % two-sided (4.78).
 N_BATCHES = 10
 TOL_SE = 5.0
 #: What a frame's fit of the perspective may be off by whatever the floor (the fit's own model error:
