@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tileloc.camera import CameraModel
+from tileloc.geometry import canonicalize
 from tileloc.render import Effects, FloorModel, render
 from tileloc.sim.real_corpus import DEGRADATIONS, RealView, degrade, load_views
 from tileloc.vision import Mismatch, TileObserver, component_errors
@@ -65,15 +66,13 @@ def test_corpus_has_its_classes_and_an_independent_truth(views: list[RealView]) 
 
 @pytest.mark.parametrize(
     ("deg", "min_read"),
-    [("clean", 0.95), ("jpeg30", 0.95), ("blur2", 0.95), ("blob20", 0.9), ("ramp", 0.95)],
+    [("clean", 0.95), ("jpeg30", 0.95), ("blur2", 0.95), ("blob20", 0.95), ("ramp", 0.95)],
 )
 def test_rectified_chessboards_are_read(
     results: dict[tuple[str, str], list[dict[str, Any]]], deg: str, min_read: float
 ) -> None:
-    """A dark blob over a fifth of the view leaves the far photos (the board 15–22 px a square,
-    magnified two to three times in the view) too little lattice for a narrow bound: there
-    unreadable is the right answer, hence 90 % for blob20 (test_no_silent_violation checks that
-    the rest say why)."""
+    """Under a dark blob over a fifth of the view too (a third masked with the band about its
+    edge): the bound is wider there, and still holds (test_no_silent_violation)."""
     rows = results[("rectified", deg)]
     read = [r for r in rows if r["status"] == "read"]
     assert len(read) >= math.ceil(min_read * len(rows)), Counter(r["reason"] or r["status"] for r in rows)
@@ -106,12 +105,37 @@ def test_no_silent_violation(
 def test_raw_perspective_views_are_read_or_flagged_as_beyond_the_model(
     results: dict[tuple[str, str], list[dict[str, Any]]],
 ) -> None:
-    """Raw views of a board seen at an angle: a view whose fit shows a perspective the model
-    leaves out (g²·q³ at the corners above its residuals) is flagged PERSPECTIVE, a counted
-    rejection, instead of unreadable; most of the rest are read."""
+    """Raw views of a board seen at an angle, through a lens the camera model does not know: a
+    view whose fit shows a perspective the model leaves out (g²·q³ at the corners above its
+    residuals), or whose centre measures another scale than the whole (a wide lens), is flagged
+    PERSPECTIVE, a counted rejection, instead of unreadable. What stays unreadable is a view too
+    small or too coarse (at most 36 px a square) to show which."""
     rows = results[("raw", "clean")]
-    assert sum(r["status"] in ("read", "flagged") for r in rows) >= 0.65 * len(rows)
-    assert sum(r["status"] == "flagged" and Mismatch.PERSPECTIVE in r["mismatch"] for r in rows) >= 5
+    views = {v.name: v for v in load_views() if v.kind == "raw"}
+    assert sum(r["status"] in ("read", "flagged") for r in rows) >= 0.85 * len(rows)
+    assert sum(r["status"] == "flagged" and Mismatch.PERSPECTIVE in r["mismatch"] for r in rows) >= 30
+    unread = [views[r["name"]] for r in rows if r["status"] == "unreadable"]
+    assert all(v.camera.px_per_tile <= 36.5 for v in unread), [v.name for v in unread]
+
+
+def test_an_unknown_wide_lens_is_flagged_never_read_wrongly() -> None:
+    """Frames through a barrel lens the model does not have: a mild one is read within its
+    bound, a strong one flagged as beyond the model (the centre's scale is not the whole's),
+    never read outside its bound and never unreadable for want of a reason."""
+    model = CameraModel(640, 480, 100.0)
+    for k1, expect_flag in ((-0.03, False), (-0.15, True)):
+        lens = CameraModel(640, 480, 100.0, fx=500.0, fy=500.0, dist=(k1, 0.0, 0.0, 0.0))
+        o = TileObserver(model)
+        for s in range(3):
+            pose = (0.1 * s + 0.03, 0.37 - 0.05 * s, 0.2 + 0.1 * s)
+            obs = o.observe(render(pose, lens, FloorModel(), None, np.random.default_rng(s)))
+            assert obs is not None, (k1, o.unreadable_reason)
+            assert bool(obs.mismatch) == expect_flag, (k1, obs.mismatch)
+            if expect_flag:
+                assert Mismatch.PERSPECTIVE in obs.mismatch and abs(obs.quality["geometry_scale_z"]) > 8
+            else:
+                e = component_errors(obs.y, canonicalize(pose))
+                assert all(abs(e[j]) <= obs.bound[j] for j in range(3))
 
 
 def test_perspective_beyond_the_model_needs_the_views_own_evidence() -> None:

@@ -26,7 +26,10 @@ BOUND_FLOOR_DEG = 0.05
 BOUND_SHADED_FACTOR = 1.25
 # Frames whose bound would exceed these are unreadable (None): a bound that wide says the fit
 # does not describe the image (no grid, heavy occlusion), not that the grid is there but vague.
-MAX_BOUND_TILES = 0.05
+# The position limit leaves a frame with a third of it masked (a shoe on a chessboard and the band
+# about its edge) readable, with a bound that holds (`tileloc bench vision --real`, blob20) and
+# still narrows the set to a small part of a tile.
+MAX_BOUND_TILES = 0.08
 MAX_BOUND_DEG = 2.0  # with the heading K of 12 (×1.25 shadowed): what 1° was at K = 8
 # Mismatch tests (`mismatch`): standard errors of the measured scale beyond the tolerance, and
 # the robust residual scales (plus a pixel floor) beyond what the line tolerance allows a grout

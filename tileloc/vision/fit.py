@@ -233,7 +233,7 @@ def fit_frame(
         quality["tilt_excess"] = excess
     se = (fit.se_y1 * noise, fit.se_y2 * noise, fit.se_delta * noise)
     gains = (fit.gain_y1, fit.gain_y2, fit.gain_delta)
-    b = bound(setup, se, gains, measured, ctx, quality)
+    b = bound(setup, se, gains, measured, ctx, quality, wide=ctx.wide)
     beyond = Mismatch.NONE
     if b is None and ctx.flag_perspective and perspective_beyond_model(setup, quality, measured):
         # Not a vague lattice but one the model cannot describe: a counted rejection, with the

@@ -18,6 +18,7 @@ from tileloc.geometry import QUARTER_PI, wrap_half, wrap_pi
 from tileloc.survey import LineMap
 from tileloc.vision import warmup
 from tileloc.vision.appearance import Contrast, ShadingMask, WorkingImage, check_image
+from tileloc.vision.bound import SCALE_K
 from tileloc.vision.evidence import orientation
 from tileloc.vision.fit import FrameFit, fit_frame
 from tileloc.vision.floor import object_mask, reject_outlier_blocks
@@ -49,6 +50,11 @@ DEFAULT_SCALE_TOL = 0.05  # camera.scale_tol's default
 # bands all but exactly, so a band biased by a cut line (the amplitude test misses lines of 2 and 4
 # texels: their fundamentals differ by ~10 %) leaves no residual and moves y by most of the bias.
 MIN_FOLD_BANDS = 4
+# A frame whose bound is too wide is flagged as beyond the model's lens when its residual is this
+# many times its centre half's, and their scales differ (`TileObserver._geometry_beyond_model`);
+# a centre of at least MIN_WINDOW_PX each way.
+GEOMETRY_RESIDUAL_RATIO = 2.0
+MIN_WINDOW_PX = 48
 
 
 class TileObserver:
@@ -120,6 +126,7 @@ class TileObserver:
         # measurement (a camera's height changes slowly), so a camera a few % off its configured
         # scale folds at its own period and needs no second fold.
         self._fold_ratio = 1.0
+        self._windows: dict[tuple[int, int], TileObserver] = {}  # `_window_observer`
 
     def observe(self, gray: np.ndarray, prior: PosePrior | None = None) -> Observation | None:
         """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read.
@@ -163,7 +170,69 @@ class TileObserver:
             # Flagged, or read: the flagged fit's orientation and scale may fold the frame again
             # well enough for a fit whose own bound holds (as any refold's does).
             obs, _ = self._read(jf, appearance, contrast.spread, prior, flag_perspective=True)
+            if obs is None:
+                obs = self._geometry_beyond_model(img, jf, appearance, contrast.spread)
         return obs, ("" if obs is not None else reason)
+
+    def _geometry_beyond_model(
+        self, img: np.ndarray, jf: np.ndarray, appearance: str, contrast: float
+    ) -> Observation | None:
+        """The frame flagged (Mismatch.PERSPECTIVE) when its lattice is there but its lens is not
+        the model's, else None (it stays unreadable).
+
+        A radial lens distortion the camera model does not know (a wide lens, uncalibrated) bends
+        the lines by the cube of the distance from the principal point and changes the scale with
+        it: the view's centre half, fitted on its own, measures a scale different from the whole
+        view's and leaves out about an eighth of its residual. Both must show, by SCALE_K of the
+        two scales' standard errors and GEOMETRY_RESIDUAL_RATIO: clutter, whose windows also
+        differ in residual, moves the scales by far less (text and cables are not periodic).
+        """
+        whole, _ = self._read(jf, appearance, contrast, None, wide=True)
+        h, w = img.shape
+        x0, y0 = w // 4, h // 4
+        window = self._window_observer(x0, y0)
+        if whole is None or window is None:
+            return None
+        crop = img[y0 : y0 + window.camera.height, x0 : x0 + window.camera.width]
+        part = window._wide_observation(np.ascontiguousarray(crop))
+        if part is None:
+            return None
+        q, qc = whole.quality, part.quality
+        residual_ratio = float(q["residual_tiles"]) / max(float(qc["residual_tiles"]), 1e-9)
+        scale_z = (float(qc["scale_ratio"]) / float(q["scale_ratio"]) - 1.0) / max(
+            math.hypot(float(q["scale_se"]), float(qc["scale_se"])), 1e-12
+        )
+        if residual_ratio < GEOMETRY_RESIDUAL_RATIO or abs(scale_z) < SCALE_K:
+            return None
+        quality = q | {"geometry_residual_ratio": residual_ratio, "geometry_scale_z": scale_z}
+        return Observation(whole.y, whole.bound, quality, whole.mismatch | Mismatch.PERSPECTIVE)
+
+    def _window_observer(self, x0: int, y0: int) -> TileObserver | None:
+        """An observer of the half-size window at (x0, y0) of this camera's view (its pixels seen
+        as they are: the same principal point, scale and lens), made once; None when a half-size
+        window is too small to be a view."""
+        key = (x0, y0)
+        if key not in self._windows:
+            cam = self.camera
+            w, h = cam.width // 2, cam.height // 2
+            if min(w, h) < MIN_WINDOW_PX:
+                return None
+            cx, cy = cam.centre_px
+            window_cam = replace(cam, width=w, height=h, cx=cx - x0, cy=cy - y0)
+            self._windows[key] = TileObserver(
+                window_cam, line_tol_tiles=self.line_tol_tiles, scale_tol=self.setup.scale_tol, appearance=self.appearance
+            )
+        return self._windows[key]
+
+    def _wide_observation(self, img: np.ndarray) -> Observation | None:
+        """The frame's fit with its bound however wide (never to be read: `_geometry_beyond_model`)."""
+        work = self.working.of(check_image(img, self.camera))
+        contrast = Contrast.of(work)
+        if not contrast.shows_grid:
+            return None
+        jf, appearance = self._shading.log_frame(work)
+        obs, _ = self._read(jf, appearance, contrast.spread, None, wide=True)
+        return obs
 
     def _read(
         self,
@@ -174,6 +243,7 @@ class TileObserver:
         objects_masked: bool = False,
         flag_perspective: bool = False,
         shaded: float | None = None,
+        wide: bool = False,
     ) -> tuple[Observation | None, str]:
         """Orientation, the fold and the fit of the log frame `jf` (NaN: dropped), refolded at the
         measured orientation and scale where the first fold was off by more than it tolerates.
@@ -185,7 +255,7 @@ class TileObserver:
         ctx = FrameContext(
             self.line_tol_tiles, orient.coherence, contrast, orient.shaded if shaded is None else shaded,
             prior, appearance,
-            objects_masked=objects_masked, flag_perspective=flag_perspective,
+            objects_masked=objects_masked, flag_perspective=flag_perspective, wide=wide,
         )  # fmt: skip
         theta0 = orient.theta_rad
         ratio = self._fold_ratio
@@ -198,13 +268,18 @@ class TileObserver:
         ):
             # The first orientation or scale was off by more than the fold tolerates well (it
             # smears the lines by the error × a block's length): fold again at the measured ones.
+            first = res
             ratio = _clamp_ratio(res.scale_ratio)
             res = self._fold_and_fit(jf, theta0 + res.heading_correction_rad, ratio, ctx)
-            if res is None:
-                return None, ctx.reason
-            if abs(res.heading_correction_rad) > MAX_HEADING_STEP_RAD:
-                return None, "heading_unsettled"
-        self._fold_ratio = _clamp_ratio(res.scale_ratio)
+            if res is None or abs(res.heading_correction_rad) > MAX_HEADING_STEP_RAD:
+                if first.obs.mismatch & Mismatch.PERSPECTIVE:
+                    # A view beyond the model's perspective has no one orientation and scale to
+                    # fold at: the first fold's flag is what the frame says (a counted rejection).
+                    first.obs.quality["appearance"] = appearance
+                    return first.obs, ""
+                return None, ctx.reason if res is None else "heading_unsettled"
+        if not wide:  # a fit not to be read does not set the next frames' fold
+            self._fold_ratio = _clamp_ratio(res.scale_ratio)
         res.obs.quality["appearance"] = appearance
         return res.obs, ""
 

@@ -15,12 +15,15 @@ import numpy as np
 
 from tileloc.camera import CameraModel
 from tileloc.geometry import wrap_half, wrap_pi
-from tileloc.vision.bound import MAX_BOUND_DEG, MAX_BOUND_TILES
+from tileloc.vision.bound import MAX_BOUND_DEG
 from tileloc.vision.types import Observation, Quality, to_robot
 
 _HOUGH_K = 8.0  # bound = K · standard error of the circular means + floor (as the primary)
 _HOUGH_FLOOR_PX = 0.5
 _HOUGH_FLOOR_DEG = 0.1
+# The baseline's own limits, twice the primary's of its time (its bound is coarser): the baseline
+# is what the primary is measured against, so it does not move with the primary's.
+_HOUGH_MAX_BOUND_TILES = 0.1
 
 
 def hough_observe(cam: CameraModel, img: np.ndarray) -> Observation | None:
@@ -83,7 +86,7 @@ def hough_observe(cam: CameraModel, img: np.ndarray) -> Observation | None:
         "se3_rad": se3,
         "bound_px": max(bound[0], bound[1]) * s,
     }
-    if max(bound[0], bound[1]) > MAX_BOUND_TILES * 2 or bound[2] > math.radians(MAX_BOUND_DEG * 2):
+    if max(bound[0], bound[1]) > _HOUGH_MAX_BOUND_TILES or bound[2] > math.radians(MAX_BOUND_DEG * 2):
         return None
     return to_robot(cam, (y1, y2, y3), bound, quality)
 

@@ -108,7 +108,9 @@ class FrameContext:
     disagree with the lattice were dropped; `objects_masked`: the frame's objects (`floor.object_mask`)
     were masked (these widen the bound). `flag_perspective`: a fit whose bound is too wide because
     the view's perspective is beyond the model is returned flagged (Mismatch.PERSPECTIVE) instead
-    of failing (the observer's last try at a frame it could not read). `unreadable`: why this frame's
+    of failing (the observer's last try at a frame it could not read). `wide`: every fit's bound
+    is given however wide (the observer's test of a view's geometry, whose fits are never read).
+    `unreadable`: why this frame's
     fits failed, in order (`UNREADABLE_REASONS`; the last is the frame's when it is unreadable) —
     the one thing the steps write into the context, the frame's own record of its failures.
     """
@@ -122,6 +124,7 @@ class FrameContext:
     outliers_dropped: bool = False
     objects_masked: bool = False
     flag_perspective: bool = False
+    wide: bool = False
     unreadable: list[str] = field(default_factory=list)
 
     @property
