@@ -23,6 +23,7 @@ from tileloc.runtime.framework.messages import (
     Odometry,
 )
 from tileloc.units import NS
+from tileloc.vision.types import Mismatch
 
 CLOCK_TOLERANCE_S = 0.5  # stamp vs this machine's clock: delivery takes ms; a clock off by this is wrong
 CAMERA_MIN_RATE = 0.5  # of camera.fps: fewer frames means a stalled camera or a saturated link
@@ -480,6 +481,15 @@ def vision_check(snap: Snapshot, px_per_tile: float, scale_tol: float) -> Check:
     if mismatch:
         reasons = functools.reduce(operator.or_, (o.reasons for o in mismatch))
         parts.append(f"{len(mismatch)} frames flagged mismatch ({reasons.wire or 'no reason given'})")
+        if Mismatch.PERSPECTIVE in reasons and 2 * len(mismatch) >= len(snap.observations):
+            # Most frames beyond the model's geometry: the camera is not what its model says (a
+            # wide lens uncalibrated, a tilted mount), and no frame of it will be read.
+            ok = False
+            hint = (
+                "most frames show a lens or perspective beyond the camera model: calibrate the lens "
+                "(`tileloc calibrate --intrinsics`) and the tilt (`tileloc calibrate --tilt`), or mount "
+                "the camera looking straight down"
+            )
     return Check(name="vision", ok=ok, detail=", ".join(parts), hint=hint)
 
 

@@ -413,7 +413,7 @@ class LocalizerNode(Node):
                         f"{k}={float(v):.6g}"
                         for k, v in sorted(obs.quality.items())
                         if _finite_number(v)
-                        and any(w in k for w in ("mismatch", "scale", "tilt", "line_residual", "line_allowed"))
+                        and any(w in k for w in ("mismatch", "scale", "tilt", "line_residual", "line_allowed", "geometry"))
                     ]
                 )
             if self.observer.lines is not None:

@@ -149,6 +149,20 @@ def test_frames_the_vision_cannot_read_or_the_localizer_refuses_fail() -> None:
     assert not by["vision"].ok and "read 30/90" in by["vision"].detail
 
 
+def test_frames_flagged_beyond_the_camera_model_say_calibrate() -> None:
+    snap = _healthy()
+    for i in range(0, len(snap.observations), 3):  # a third flagged: a warning in the detail only
+        t, o = snap.observations[i]
+        snap.observations[i] = (t, msgspec.structs.replace(o, mismatch=True, mismatch_reason="perspective"))
+    vision = _by(evaluate(snap, CONFIG))["vision"]
+    assert vision.ok and "30 frames flagged mismatch (perspective)" in vision.detail
+    for i in range(len(snap.observations)):  # all of them: the camera is not what its model says
+        t, o = snap.observations[i]
+        snap.observations[i] = (t, msgspec.structs.replace(o, mismatch=True, mismatch_reason="perspective"))
+    vision = _by(evaluate(snap, CONFIG))["vision"]
+    assert not vision.ok and "--intrinsics" in vision.hint and "--tilt" in vision.hint
+
+
 def test_silent_parts_fail_with_hints() -> None:
     snap = _healthy()
     snap.images.clear()

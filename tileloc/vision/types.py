@@ -26,8 +26,10 @@ class Mismatch(enum.Flag):
     SCALE: the measured scale is outside px_per_tile·(1 ± scale_tol); SCALES: the two line
     families measure scales further apart than the line tolerance allows; LATTICE: a grout line
     lies farther from the fitted lattice than the line tolerance allows; PERSPECTIVE: the view
-    shows a perspective the fit's model (a downward camera, perspective to first order) cannot
-    describe, and its bound would be too wide to use (`tileloc.vision.bound.perspective_beyond_model`). On the wire (recordings,
+    shows a geometry the fit's model (a downward camera, perspective to first order, the camera
+    model's lens) cannot describe, and its bound would be too wide to use: a perspective beyond
+    first order (`tileloc.vision.bound.perspective_beyond_model`) or a lens the camera model does
+    not know (`TileObserver._geometry_beyond_model`). On the wire (recordings,
     `state/observation`) the reasons are their lower-case names joined by "+" (`wire`, `parse`).
     """
 
