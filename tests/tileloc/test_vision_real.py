@@ -79,12 +79,14 @@ def test_rectified_chessboards_are_read(
     assert all(r["appearance"] == "chessboard" for r in read)
 
 
-def test_cluttered_views_are_unreadable_and_say_why(
+def test_cluttered_views_are_read_or_say_why(
     results: dict[tuple[str, str], list[dict[str, Any]]],
 ) -> None:
-    """Text and a cable across most of a small view leave too little lattice the fit can trust:
-    never read wrongly (test_no_silent_violation), and each says why."""
+    """Text and a cable on a chessboard (the board's own two levels in the wrong places): masked,
+    most views are read (within their bound: test_no_silent_violation); where too little is
+    left, each says why."""
     rows = results[("rectified", "clutter")]
+    assert sum(r["status"] == "read" for r in rows) >= 0.6 * len(rows)
     reasons = {r["reason"] for r in rows if r["status"] == "unreadable"}
     assert reasons <= {"too_little_lattice", "bound_too_wide", "heading_unsettled", "degenerate_fit"}
 

@@ -129,7 +129,9 @@ def object_mask(work: np.ndarray, period_px: float, appearance: str = "dark_grou
     dark = cv2.convertScaleAbs(level, alpha=_OBJECT_DARK_RATIO, beta=8.0 * (_OBJECT_DARK_RATIO - 1.0))
     hit = cv2.compare(work, dark, cv2.CMP_LT)
     if appearance == "dark_grout":
-        bright = cv2.convertScaleAbs(level, alpha=_OBJECT_BRIGHT_RATIO, beta=8.0 * (_OBJECT_BRIGHT_RATIO - 1.0))
+        bright = cv2.convertScaleAbs(
+            level, alpha=_OBJECT_BRIGHT_RATIO, beta=8.0 * (_OBJECT_BRIGHT_RATIO - 1.0)
+        )
         hit = cv2.bitwise_or(hit, cv2.compare(work, bright, cv2.CMP_GT))
     if cv2.countNonZero(hit) == 0:
         return None
@@ -227,3 +229,67 @@ def reject_outlier_blocks(fam1: np.ndarray, fam2: np.ndarray, p: float) -> tuple
     a1[1, ~keep[:k1]] = 0.0
     a2[1, ~keep[k1:]] = 0.0
     return f1, f2, dropped
+
+
+# A chessboard pixel is clutter when it lies this share of the board's local contrast (half the
+# step between its squares) off the board's own picture: past halfway to the other square's level.
+_CHESS_CLUTTER_SHARE = 0.5
+# Near a line the picture is the blur's and the phase's, not the board's: pixels within this many
+# tiles of one are not tested (the margin then spreads what is found over them).
+_CHESS_LINE_BAND_TILES = 0.1
+# What is masked around each pixel found, in tiles: the lines it crosses, the derivatives' reach.
+_CHESS_CLUTTER_MARGIN_TILES = 0.05
+# Beyond this share of the frame masked, what is left is not the lattice's to read.
+_CHESS_CLUTTER_MAX_SHARE = 0.5
+
+
+def chessboard_clutter_mask(rot: np.ndarray, phases: tuple[float, float], p: int) -> np.ndarray | None:
+    """Where a chessboard's grid frame `rot` (log grey levels, NaN: no data; a tile `p` pixels,
+    grid-aligned) disagrees with the board's own picture at a fit's camera-frame `phases`, as a
+    boolean mask with a margin; None where it shows nothing (or too much to leave a lattice).
+
+    A chessboard is two levels in alternate squares, each smooth under the light: about any
+    pixel, the mean over two tiles each way is the board's middle level m and the mean of the
+    pixels' departures from it, signed by their square, its half-step a. What lies on the board
+    (text, a cable, a shoe) is where a pixel is nearer the other square's level than its own,
+    |rot − m − a·s| > _CHESS_CLUTTER_SHARE·|a|: found away from the lines, grown over them. Done
+    twice, the second time without the first's clutter in m and a.
+    """
+    hr, wr = rot.shape
+    rc, cc = (hr - 1) // 2, (wr - 1) // 2
+    # The fold's convention (`fold.fold_mid_tile`): family 1's lines lie at rows rc − P·φ1 mod P,
+    # family 2's at columns cc − P·φ2 mod P.
+    fr = np.mod(np.arange(hr) - (rc - p * phases[0]), p)
+    fc = np.mod(np.arange(wr) - (cc - p * phases[1]), p)
+    sr = np.where(np.mod(np.floor((np.arange(hr) - (rc - p * phases[0])) / p), 2) == 0, 1.0, -1.0)
+    sc = np.where(np.mod(np.floor((np.arange(wr) - (cc - p * phases[1])) / p), 2) == 0, 1.0, -1.0)
+    sign = (sr[:, None] * sc[None, :]).astype(np.float32)
+    band = _CHESS_LINE_BAND_TILES * p
+    away = (np.minimum(fr, p - fr) > band)[:, None] & (np.minimum(fc, p - fc) > band)[None, :]
+    valid = np.isfinite(rot)
+    if not valid.any():
+        return None
+    k = 2 * p + 1  # two tiles each way: four squares, two of each level
+    use = valid.copy()
+    found = np.zeros_like(valid)
+    for _ in range(2):
+        w = use.astype(np.float32)
+        x = np.where(use, rot, 0.0).astype(np.float32)
+        n = cv2.boxFilter(w, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        n = np.maximum(n, 1.0)
+        m = cv2.boxFilter(x, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT) / n
+        a = cv2.boxFilter(np.where(use, (rot - m) * sign, 0.0).astype(np.float32), -1, (k, k), normalize=False,
+                          borderType=cv2.BORDER_CONSTANT) / n  # fmt: skip
+        with np.errstate(invalid="ignore"):
+            resid = np.abs(rot - m - a * sign)
+            found = valid & away & (resid > _CHESS_CLUTTER_SHARE * np.abs(a))
+        use = valid & ~found
+    if not found.any():
+        return None
+    r = 2 * int(math.ceil((_CHESS_CLUTTER_MARGIN_TILES + _CHESS_LINE_BAND_TILES) * p)) + 1
+    grown = cv2.dilate(found.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r))).astype(
+        bool
+    )
+    if np.count_nonzero(grown & valid) > _CHESS_CLUTTER_MAX_SHARE * np.count_nonzero(valid):
+        return None
+    return grown

@@ -21,7 +21,7 @@ from tileloc.vision.appearance import Contrast, ShadingMask, WorkingImage, check
 from tileloc.vision.bound import SCALE_K
 from tileloc.vision.evidence import orientation
 from tileloc.vision.fit import FrameFit, fit_frame
-from tileloc.vision.floor import object_mask, reject_outlier_blocks
+from tileloc.vision.floor import chessboard_clutter_mask, object_mask, reject_outlier_blocks
 from tileloc.vision.fold import (
     GridFrame,
     fold_bands,
@@ -161,7 +161,9 @@ class TileObserver:
             masked_jf = jf.copy()
             masked_jf[mask] = np.nan
             shaded = float(np.count_nonzero(np.isnan(jf))) / jf.size  # the shadow mask's alone
-            obs, reason = self._read(masked_jf, appearance, contrast.spread, prior, objects_masked=True, shaded=shaded)
+            obs, reason = self._read(
+                masked_jf, appearance, contrast.spread, prior, objects_masked=True, shaded=shaded
+            )
             if obs is not None:
                 obs.quality["object_fraction"] = float(np.count_nonzero(mask)) / mask.size
                 return obs, ""
@@ -220,7 +222,10 @@ class TileObserver:
             cx, cy = cam.centre_px
             window_cam = replace(cam, width=w, height=h, cx=cx - x0, cy=cy - y0)
             self._windows[key] = TileObserver(
-                window_cam, line_tol_tiles=self.line_tol_tiles, scale_tol=self.setup.scale_tol, appearance=self.appearance
+                window_cam,
+                line_tol_tiles=self.line_tol_tiles,
+                scale_tol=self.setup.scale_tol,
+                appearance=self.appearance,
             )
         return self._windows[key]
 
@@ -260,6 +265,19 @@ class TileObserver:
         theta0 = orient.theta_rad
         ratio = self._fold_ratio
         res = self._fold_and_fit(jf, theta0, ratio, ctx)
+        if res is None and not wide:
+            # Clutter's edges (text, a cable) can pull the line evidence's orientation off by more
+            # than the fold tolerates, and the fold at it smears every line: the fit of that fold,
+            # however wide its bound, still measures by how much. Folded again there, the frame
+            # is read with a bound of its own, as any refold's.
+            probe = self._fold_and_fit(jf, theta0, ratio, replace(ctx, wide=True, prior=None))
+            if probe is not None and (
+                abs(probe.heading_correction_rad) > MAX_HEADING_STEP_RAD
+                or abs(probe.scale_ratio / ratio - 1.0) > MAX_FOLD_SCALE_ERROR
+            ):
+                theta0 += probe.heading_correction_rad
+                ratio = _clamp_ratio(probe.scale_ratio)
+                res = self._fold_and_fit(jf, theta0, ratio, ctx)
         if res is None:
             return None, ctx.reason
         if (
@@ -292,6 +310,17 @@ class TileObserver:
         hr, wr = grid.rot.shape
         fam1, fam2 = fold_families(grid.rot, fold_layout(hr, wr, self.working.period))
         res = fit_frame(self.setup, fam1, fam2, theta0, ratio, ctx)
+        lattice_flags = Mismatch.LATTICE | Mismatch.SCALES
+        if (
+            (res is None or res.obs.mismatch & lattice_flags)
+            and ctx.appearance == "chessboard"
+            and not ctx.wide
+        ):
+            # What lies on a chessboard leaves it unreadable or biases the bands it crosses (a
+            # lattice the tests flag): masked, the board around it may be read.
+            masked = self._chessboard_clutter_masked(grid, fam1, fam2, theta0, ratio, ctx)
+            if masked is not None:
+                grid, fam1, fam2, res = masked
         if res is None:
             # Unreadable as a whole: drop the blocks that are not the lattice's (text, a stain, a
             # shoe: `reject_outlier_blocks`) and fit the rest, with the bound that fit calls for.
@@ -316,6 +345,41 @@ class TileObserver:
         ):
             res = self._refit_mid_tile(grid, res, theta0, ratio, ctx)
         return res
+
+    def _chessboard_clutter_masked(
+        self,
+        grid: GridFrame,
+        fam1: np.ndarray,
+        fam2: np.ndarray,
+        theta0: float,
+        ratio: float,
+        ctx: FrameContext,
+    ) -> tuple[GridFrame, np.ndarray, np.ndarray, FrameFit] | None:
+        """A chessboard frame unreadable as a whole (or flagged), read with what lies on the board masked
+        (`floor.chessboard_clutter_mask`, at the phases of this fold's fit however wide): the
+        masked grid, its blocks and its fit; None when nothing was masked or the masked frame is
+        no more readable (the frame then goes on as it was, its reasons its own). Text and cables
+        on a chessboard are its own two levels in the wrong places, which no level test finds
+        (`floor.object_mask`) but the board's picture does.
+        """
+        tried = len(ctx.unreadable)
+        probe = fit_frame(self.setup, fam1, fam2, theta0, ratio, replace(ctx, wide=True))
+        if probe is None:
+            del ctx.unreadable[tried:]
+            return None
+        mask = chessboard_clutter_mask(grid.rot, probe.phases, self.working.period)
+        if mask is None:
+            return None
+        rot = grid.rot.copy()
+        rot[mask] = np.nan
+        hr, wr = rot.shape
+        m1, m2 = fold_families(rot, fold_layout(hr, wr, self.working.period))
+        res = fit_frame(self.setup, m1, m2, theta0, ratio, replace(ctx, objects_masked=True))
+        if res is None:
+            del ctx.unreadable[tried:]
+            return None
+        res.obs.quality["object_fraction"] = float(np.count_nonzero(mask)) / mask.size
+        return GridFrame(rot, grid.m), m1, m2, res
 
     def _refit_mid_tile(
         self, grid: GridFrame, first: FrameFit, theta0: float, ratio: float, ctx: FrameContext
