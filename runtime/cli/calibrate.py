@@ -1,6 +1,7 @@
 """`tileloc calibrate IMAGES...`: px_per_tile from the grid period, without a ruler.
 `tileloc calibrate --latency RUN.mcap`: the camera's latency from a recording.
 `tileloc calibrate --tilt RUN.mcap`: the camera's tilt from a recording's frames.
+`tileloc calibrate --readout RUN.mcap`: a rolling shutter's readout time from a recording's frames.
 `tileloc calibrate --intrinsics --pattern 9x6 IMAGE...`: the lens (fx, fy, cx, cy, distortion)
 from chessboard photos, `--write FILE` as a ROS camera_info YAML for `camera.intrinsics_file`.
 
@@ -19,12 +20,19 @@ averages it into the camera's tilt, with a tolerance from batch means. Record wi
 recording's default every 10th frame is enough), a few minutes over varied headings and places: a
 frame's figure also holds its own grout lines' offsets, which only many views average out. Add to
 the printed tolerance whatever the mount may move in use (a camera on a sprung bracket).
+
+With `--readout`, each recorded frame taken while the robot moves is unrolled (`Unroll`) with
+every readout of a grid, using the odometry's speed and turn rate at the frame, and the vision fits
+each; `tileloc.readout` takes the readout whose frames fit best, with a 95 % interval. Record with
+images, a run that drives and turns (the default figure of eight, a minute), with
+`camera.latency_s` calibrated first (the frame's instant on the odometry's time line).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -54,6 +62,12 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="RUN.mcap",
         default=None,
         help="estimate camera.tilt_rad/tilt_axis_rad/tilt_tol_rad from a recording's frames",
+    )
+    parser.add_argument(
+        "--readout",
+        metavar="RUN.mcap",
+        default=None,
+        help="estimate camera.readout_s/readout_tol_s (rolling shutter) from a recording's frames",
     )
     parser.add_argument(
         "--intrinsics",
@@ -239,6 +253,122 @@ def _run_tilt(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_readout(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tileloc.readout import MIN_FRAMES, ReadoutGrid, estimate_readout, frame_misfit, is_moving
+    from tileloc.runtime.bridges.recording import inspect_mcap, key_path, read_messages
+    from tileloc.runtime.framework.config import config_from_args
+    from tileloc.runtime.framework.models import camera_model, tile_observer
+
+    config = config_from_args(args)
+    camera = camera_model(config)
+    observer = tile_observer(config)
+    grid = ReadoutGrid(camera, config.camera.fps)
+    size_m = config.tiles.size_m
+    counts = {"frames": 0, "moving": 0, "unreadable": 0, "bad": 0, "outside_odometry": 0}
+    rows: list[list[float]] = []
+    bar = Progress("calibrate", None, StatusLine(enabled=args.quiet <= 0))
+    try:
+        with bar:
+            info = inspect_mcap(args.readout)
+            n_images = sum(v.count for k, v in info.keys.items() if key_path(k) == "camera/image")
+            if not n_images:
+                bar.close()
+                print(
+                    f"tileloc calibrate: {args.readout}: no camera/image frames in the recording: "
+                    "record with images (`tileloc record`, `tileloc sim --record`, --record-images-every N ≥ 1)",
+                    file=sys.stderr,
+                )
+                return 1
+            odo = [(r.msg.stamp_ns, r.msg.speed_m_s, r.msg.turn_rate_rad_s)
+                   for r in read_messages(args.readout, ("sensors/odometry",), strict=False) if r.msg is not None]  # fmt: skip
+            if len(odo) < 2:
+                bar.close()
+                print(
+                    f"tileloc calibrate: {args.readout}: no sensors/odometry in the recording: the unroll "
+                    "needs the speed and turn rate at each frame",
+                    file=sys.stderr,
+                )
+                return 1
+            ot, ov, ow = (np.array(a) for a in zip(*sorted(odo), strict=True))
+            latency_ns = config.camera.latency_s * 1e9
+            bar.start(n_images)
+            for rec in read_messages(args.readout, ("camera/image",), strict=False):
+                counts["frames"] += 1
+                bar.advance()
+                msg = rec.msg
+                if msg is None or msg.pixels.shape != (camera.height, camera.width):
+                    counts["bad"] += 1
+                    continue
+                t_ns = msg.stamp_ns - latency_ns
+                if not ot[0] <= t_ns <= ot[-1]:
+                    counts["outside_odometry"] += 1
+                    continue
+                speed_m_s, turn = float(np.interp(t_ns, ot, ov)), float(np.interp(t_ns, ot, ow))
+                if not is_moving(speed_m_s, turn):
+                    continue
+                counts["moving"] += 1
+                row = []
+                for img in grid.frames(msg.pixels, speed_m_s / size_m, turn):
+                    obs = observer.observe(img)
+                    q = None if obs is None else obs.quality
+                    row.append(math.nan if q is None else frame_misfit(q["residual_tiles"], q["scale_split"]))
+                if all(math.isnan(x) for x in row):
+                    counts["unreadable"] += 1
+                rows.append(row)
+    except (OSError, ValueError) as exc:
+        print(f"tileloc calibrate: {args.readout}: {exc}", file=sys.stderr)
+        return 2
+    fit = estimate_readout(grid.grid_s, np.array(rows).reshape(len(rows), grid.grid_s.size))
+    if fit is None:
+        why = (
+            "the robot never moved: record a run that drives (and turns)"
+            if not counts["moving"]
+            else f"the readout needs at least {MIN_FRAMES} readable ones: record longer, or more images"
+        )
+        print(
+            f"tileloc calibrate: {args.readout}: {counts['moving']} moving frames of {counts['frames']} "
+            f"({counts['unreadable']} unreadable, {counts['bad']} bad, {counts['outside_odometry']} outside the "
+            f"odometry): {why}",
+            file=sys.stderr,
+        )
+        return 1
+    # The model's readout runs from the top row (camera.readout_s ≥ 0): an estimate below 0 is a
+    # global shutter within its interval, or a sensor read from the bottom row (an image turned over).
+    readout_s = max(fit.readout_s, 0.0)
+    tol_s = max(fit.high_s - readout_s, readout_s - max(fit.low_s, 0.0))
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "readout_s": readout_s,
+                    "readout_tol_s": tol_s,
+                    "estimate_s": fit.readout_s,
+                    "low_s": fit.low_s,
+                    "high_s": fit.high_s,
+                    "se_s": fit.se_s,
+                    "frames": fit.n,
+                    "counts": counts,
+                }
+            )
+        )
+    else:
+        print(
+            f"readout = {fit.readout_s * 1e3:.1f} ms, 95 % interval {fit.low_s * 1e3:.1f} … {fit.high_s * 1e3:.1f} ms "
+            f"(frames {fit.n} of {counts['moving']} moving, {counts['frames']} recorded)"
+        )
+        if fit.high_s < 0:
+            print(
+                "warning: the rows are read from the bottom up (or the image is turned over): camera.readout_s "
+                "counts from the top row; turn the image (camera.mount_yaw_rad) or the sensor's readout"
+            )
+        elif fit.low_s <= 0:
+            print("a global shutter (readout 0) is within the interval")
+        print(f"use: --set camera.readout_s={readout_s:.4f} --set camera.readout_tol_s={tol_s:.4f}")
+    return 0
+
+
 def _print_calibration(cal: Calibration, args: argparse.Namespace) -> None:
     i = cal.intrinsics
     if args.json:
@@ -302,8 +432,10 @@ def _write_camera_info(cal: Calibration, path: str, quiet: bool = False) -> None
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.latency and args.tilt:
-        print("tileloc calibrate: --latency and --tilt are two runs: give one", file=sys.stderr)
+    if sum(bool(x) for x in (args.latency, args.tilt, args.readout)) > 1:
+        print(
+            "tileloc calibrate: --latency, --tilt and --readout are separate runs: give one", file=sys.stderr
+        )
         return 2
     if args.intrinsics:
         return _run_intrinsics(args)
@@ -311,9 +443,11 @@ def _run(args: argparse.Namespace) -> int:
         return _run_latency(args)
     if args.tilt:
         return _run_tilt(args)
+    if args.readout:
+        return _run_readout(args)
     if not args.images:
         print(
-            "tileloc calibrate: give images of the floor, --latency RUN.mcap or --tilt RUN.mcap",
+            "tileloc calibrate: give images of the floor, --latency RUN.mcap, --tilt RUN.mcap or --readout RUN.mcap",
             file=sys.stderr,
         )
         return 2
@@ -354,7 +488,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 CALIBRATE = Command(
-    help="estimate camera px_per_tile from images of the floor, or camera latency or tilt from a recording",
+    help="estimate camera px_per_tile from images of the floor, or camera latency, tilt or readout from a recording",
     run=_run,
     add_arguments=_add_arguments,
 )
