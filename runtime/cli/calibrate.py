@@ -277,7 +277,7 @@ def _run_readout(args: argparse.Namespace) -> int:
                 bar.close()
                 print(
                     f"tileloc calibrate: {args.readout}: no camera/image frames in the recording: "
-                    "record with images (`tileloc record`, `tileloc sim --record`, --record-images-every N ≥ 1)",
+                    "record with images (`tileloc record --image-every N`, `tileloc sim --record-images-every N`)",
                     file=sys.stderr,
                 )
                 return 1

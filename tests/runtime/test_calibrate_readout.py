@@ -43,7 +43,9 @@ def test_calibrate_readout_finds_a_rolling_shutters_readout(
     assert out["readout_tol_s"] == pytest.approx(0.5 * (out["high_s"] - out["low_s"]))
 
 
-def test_calibrate_readout_of_a_global_shutter_is_zero(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_calibrate_readout_of_a_global_shutter_is_zero(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     run = tmp_path / "global.mcap"
     _record(run, 0.0)
     out = _calibrate(run, capsys)
@@ -63,11 +65,19 @@ def _write_run(path: Path, *, frames: int, odometry: bool, speed_m_s: float = 0.
     for k in range(frames):
         pixels = renderer.render((0.3 + 0.01 * k, 0.2, 0.4))
         stamp_ns = 200_000_000 + k * 100_000_000
-        events.append((stamp_ns, "camera/image", m.Image(m.ImageHeader(stamp_ns=stamp_ns, width=640, height=480), pixels)))
+        events.append(
+            (
+                stamp_ns,
+                "camera/image",
+                m.Image(m.ImageHeader(stamp_ns=stamp_ns, width=640, height=480), pixels),
+            )
+        )
     if odometry:
         for k in range(frames * 10 + 40):
             v = speed_m_s
-            odo = m.Odometry(stamp_ns=k * 10_000_000, v_left_m_s=v, v_right_m_s=v, speed_m_s=v, turn_rate_rad_s=0.0)
+            odo = m.Odometry(
+                stamp_ns=k * 10_000_000, v_left_m_s=v, v_right_m_s=v, speed_m_s=v, turn_rate_rad_s=0.0
+            )
             events.append((odo.stamp_ns, "sensors/odometry", odo))
     with McapWriter(path) as writer:
         for t_ns, key, msg in sorted(events, key=lambda e: e[0]):
@@ -110,7 +120,10 @@ def test_calibrate_readout_prints_the_config_line(tmp_path: Path, capsys: pytest
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("readout = ") and "(frames 24 of 24 moving, 24 recorded)" in lines[0]
     assert "a global shutter (readout 0) is within the interval" in lines
-    assert lines[-1].startswith("use: --set camera.readout_s=0.0") and "--set camera.readout_tol_s=0.0" in lines[-1]
+    assert (
+        lines[-1].startswith("use: --set camera.readout_s=0.0")
+        and "--set camera.readout_tol_s=0.0" in lines[-1]
+    )
 
 
 def test_the_grid_is_symmetric_and_its_negative_half_is_the_motion_reversed() -> None:
