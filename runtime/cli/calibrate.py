@@ -260,6 +260,7 @@ def _run_readout(args: argparse.Namespace) -> int:
     from tileloc.runtime.bridges.recording import inspect_mcap, key_path, read_messages
     from tileloc.runtime.framework.config import config_from_args
     from tileloc.runtime.framework.models import camera_model, tile_observer
+    from tileloc.vision import warmup as vision_kernels
 
     config = config_from_args(args)
     camera = camera_model(config)
@@ -293,6 +294,10 @@ def _run_readout(args: argparse.Namespace) -> int:
                 return 1
             ot, ov, ow = (np.array(a) for a in zip(*sorted(odo), strict=True))
             latency_ns = config.camera.latency_s * 1e9
+            if vision_kernels.cache_is_cold():  # said, not a status line stuck at frame 1
+                bar.line.note(
+                    f"tileloc calibrate: compiling the vision's kernels, once, ~{vision_kernels.COMPILE_ESTIMATE_S} s"
+                )
             bar.start(n_images)
             for rec in read_messages(args.readout, ("camera/image",), strict=False):
                 counts["frames"] += 1
@@ -334,16 +339,19 @@ def _run_readout(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    # The model's readout runs from the top row (camera.readout_s ≥ 0): an estimate below 0 is a
-    # global shutter within its interval, or a sensor read from the bottom row (an image turned over).
-    readout_s = max(fit.readout_s, 0.0)
-    tol_s = max(fit.high_s - readout_s, readout_s - max(fit.low_s, 0.0))
+    # The model's readout runs from the top row (camera.readout_s ≥ 0). An interval that holds 0 is
+    # a global shutter's, whose frames the localizer then need not unroll; one below 0, a sensor
+    # read from the bottom row (an image turned over), which the model cannot take.
+    global_shutter = fit.low_s <= 0.0 <= fit.high_s
+    readout_s = 0.0 if global_shutter else max(fit.readout_s, 0.0)
+    tol_s = max(fit.high_s, 0.0) if global_shutter else fit.tol_s
     if args.json:
         print(
             json.dumps(
                 {
                     "readout_s": readout_s,
                     "readout_tol_s": tol_s,
+                    "global_shutter": global_shutter,
                     "estimate_s": fit.readout_s,
                     "low_s": fit.low_s,
                     "high_s": fit.high_s,
@@ -363,7 +371,7 @@ def _run_readout(args: argparse.Namespace) -> int:
                 "warning: the rows are read from the bottom up (or the image is turned over): camera.readout_s "
                 "counts from the top row; turn the image (camera.mount_yaw_rad) or the sensor's readout"
             )
-        elif fit.low_s <= 0:
+        elif global_shutter:
             print("a global shutter (readout 0) is within the interval")
         print(f"use: --set camera.readout_s={readout_s:.4f} --set camera.readout_tol_s={tol_s:.4f}")
     return 0

@@ -50,7 +50,9 @@ def test_calibrate_readout_of_a_global_shutter_is_zero(
     _record(run, 0.0)
     out = _calibrate(run, capsys)
     assert out["low_s"] <= 0.0 <= out["high_s"] < 0.003
-    assert abs(out["estimate_s"]) < 0.002 and out["readout_s"] >= 0.0
+    assert abs(out["estimate_s"]) < 0.002
+    # What the config should take: no readout (the localizer then does not unroll), ± the interval.
+    assert out["readout_s"] == 0.0 and out["readout_tol_s"] == out["high_s"]
 
 
 def _write_run(path: Path, *, frames: int, odometry: bool, speed_m_s: float = 0.0) -> None:
@@ -121,7 +123,7 @@ def test_calibrate_readout_prints_the_config_line(tmp_path: Path, capsys: pytest
     assert lines[0].startswith("readout = ") and "(frames 24 of 24 moving, 24 recorded)" in lines[0]
     assert "a global shutter (readout 0) is within the interval" in lines
     assert (
-        lines[-1].startswith("use: --set camera.readout_s=0.0")
+        lines[-1].startswith("use: --set camera.readout_s=0.0000 ")
         and "--set camera.readout_tol_s=0.0" in lines[-1]
     )
 
