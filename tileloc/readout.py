@@ -53,7 +53,8 @@ MIN_TURN_RATE_RAD_S = 0.1
 
 @dataclass(frozen=True)
 class ReadoutFit:
-    """The estimate and its 95 % interval (s); `n` frames used; `misfit` the total on the grid."""
+    """The estimate and its 95 % interval (s); `n` frames used; `grid_s`, `misfit`: the readouts
+    about the minimum the vertex was fitted on, and the frames' summed misfit there."""
 
     readout_s: float
     low_s: float
