@@ -400,6 +400,8 @@ class LocalizerNode(Node):
             return
         if obs is None:
             self.ctx.count("image_unreadable")
+            # Why, one counter a reason (`tileloc.vision.types.UNREADABLE_REASONS`): what to fix.
+            self.ctx.count(f"unreadable_{self.observer.unreadable_reason or 'unknown'}")
             self.loc.predict_to(max(msg.stamp_ns, self.loc.stamp_ns or 0))
         else:
             mismatch = bool(obs.mismatch)

@@ -46,6 +46,19 @@ def test_bit_identical_frames_are_refused_as_frozen() -> None:
     assert host.detail.get("image_frozen") == 2
 
 
+def test_unreadable_frames_are_counted_with_their_reason() -> None:
+    ls, host = _rig()
+    _send(ls, "sensors/odometry", _odo(1))
+    blank = np.full((48, 64), 128, np.uint8)
+    noise = np.random.default_rng(2).integers(0, 256, (48, 64), dtype=np.uint8)
+    for k, pixels in enumerate((blank, noise, blank), start=1):
+        _send(ls, "camera/image", m.Image(m.ImageHeader(stamp_ns=k * NS // 30, width=64, height=48), pixels))
+    assert host.detail.get("image_unreadable") == 3
+    assert host.detail.get("unreadable_blank") == 2  # a lens cap, a saturated frame: no contrast
+    reasons = {k: v for k, v in host.detail.items() if k.startswith("unreadable_") and k != "unreadable_blank"}
+    assert sum(reasons.values()) == 1 and "unreadable_unknown" not in reasons, reasons
+
+
 def test_a_backward_clock_step_rebases_instead_of_refusing_everything() -> None:
     ls, host = _rig()
     ls.run_for(5.0)
