@@ -29,8 +29,9 @@ decisions:
     measured: >-
       {bench-vision:primary.median_ms:.2f} ms per 640×480 frame against Hough's
       {bench-vision:hough.median_ms:.1f} ms ({bench-vision:speed_ratio:.0f}× faster), median position
-      error {bench-vision:primary.median_pos_err_px:.3f} px, {bench-vision:primary.bound_violations}
-      bound violations.
+      error {bench-vision:primary.median_pos_err_px:.3f} px; unflagged frames beyond their bound:
+      {bench-vision:primary.bound_violations}, of which
+      {bench-vision:primary.bound_violations_outside_tolerances} on frames outside the tolerances.
 
   - decision: "The vision's fold, fit and orientation sums are compiled (numba, tileloc/vision/: fold.py, fit_kernels.py, evidence.py)."
     measured: >-
