@@ -56,11 +56,15 @@ class SdkSink:
         self._channels_lock = threading.Lock()
 
     def log(self, spec: ChannelSpec, data: bytes, t_ns: int) -> None:
+        self.open(spec).log(data, log_time=t_ns)
+
+    def open(self, spec: ChannelSpec) -> Any:
+        """`spec`'s channel, made the first time."""
         ch = self._channels.get(spec.topic)
         if ch is None:
             with self._channels_lock:
                 ch = self._channels.get(spec.topic) or self._new_channel(spec)
-        ch.log(data, log_time=t_ns)
+        return ch
 
     def _new_channel(self, spec: ChannelSpec) -> Any:
         import foxglove
@@ -249,6 +253,16 @@ class FoxgloveBridge:
             self._specs[path] = spec
         return spec
 
+    def known_specs(self) -> list[ChannelSpec]:
+        """The channels every robot has (the scene's topics and the key table's fixed keys), so a
+        sink can make them before any client connects: the SDK's server can lose a channel made
+        while a client is connecting (its subscription then names a channel it does not know)."""
+        from tileloc.runtime.bridges.foxglove_scene import TOPICS
+        from tileloc.runtime.framework.keys import KEYS
+
+        specs = [self._protobuf_spec(topic, cls) for topic, cls in TOPICS.items()]
+        return specs + [self._json_spec(path) for path in KEYS if "*" not in path and path != "camera/image"]
+
     def handle(self, full_key: str, payload: bytes, t_ns: int) -> None:
         """Log one Zenoh sample (and what derives from it) on the sink's channels."""
         import foxglove.messages as fm
@@ -297,14 +311,17 @@ def _foxglove(args: argparse.Namespace) -> int:
             import foxglove
 
             sink: Any = SdkSink()
+            bridge = FoxgloveBridge(config, sink, image_format=args.image_format)
+            for spec in bridge.known_specs():
+                sink.open(spec)
             server = foxglove.start_server(name=name, host=args.host, port=args.port, context=sink.context)
         else:
             server = sink = WsV1Server(args.host, args.port, name)
+            bridge = FoxgloveBridge(config, sink, image_format=args.image_format)
     except Exception as exc:  # port in use, bad address
         print(f"tileloc foxglove: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         bus.close()
         return 1
-    bridge = FoxgloveBridge(config, sink, image_format=args.image_format)
     bus.subscribe(key(config.robot.id, "**"), bridge.on_sample)
     stop = _Stopper(args.duration)
     print(

@@ -58,12 +58,20 @@ async def _first_pose(port: int, timeout_s: float, subprotocol: str) -> tuple[di
         channels: dict[int, dict] = {}
         subscribed = None
         while time.monotonic() < deadline:
-            frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
+            try:
+                frame = await asyncio.wait_for(ws.recv(), timeout=max(0.1, deadline - time.monotonic()))
+            except TimeoutError:
+                break
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg.get("op") == "advertise":
                     for ch in msg["channels"]:
                         channels[ch["id"]] = ch
+                if msg.get("op") == "unadvertise":  # as a viewer does: forget it, take the new one
+                    for cid in msg["channelIds"]:
+                        channels.pop(cid, None)
+                        if subscribed is not None and subscribed["id"] == cid:
+                            subscribed = None
                 pose = [c for c in channels.values() if c["topic"] == "/estimate/pose"]
                 if pose and subscribed is None:
                     subscribed = pose[0]
@@ -97,7 +105,7 @@ def test_foxglove_server_streams_the_pose_of_a_running_sim(
             try:
                 subscribed, (log_time, pose), topics = asyncio.run(_first_pose(port, 90, subprotocol))
                 break
-            except OSError:
+            except ConnectionError:  # refused: not listening yet
                 assert server.poll() is None, (tmp_path / "foxglove.log").read_text()
                 assert time.monotonic() < deadline, "the server never listened"
                 time.sleep(0.5)
