@@ -33,7 +33,7 @@ from tileloc.runtime.cli.bench import Bench, progress_of
 from tileloc.runtime.cli.progress import Progress
 from tileloc.runtime.framework.config import config_from_args
 from tileloc.runtime.framework.models import model_tolerances
-from tileloc.vision import TileObserver, component_errors
+from tileloc.vision import Observation, TileObserver, component_errors
 
 _REPEATS = 3
 
@@ -48,6 +48,18 @@ def _add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also the real photographs of tests/data/real (per class and degradation)",
     )
+
+
+def _timed_observe(observer: TileObserver, img: np.ndarray) -> tuple[Observation | None, float]:
+    """The observation of `img` and the best of _REPEATS timings of it (s): the machine may be
+    shared, and contention only ever adds time (as timeit does)."""
+    best = math.inf
+    obs = None
+    for _ in range(_REPEATS):
+        t0 = time.perf_counter()
+        obs = observer.observe(img)
+        best = min(best, time.perf_counter() - t0)
+    return obs, best
 
 
 def _summary(rows: list[dict[str, Any]], times_s: list[float], frames: int) -> dict[str, Any]:
@@ -124,13 +136,7 @@ def _measure(
                     tilt=case.model_tilt,
                 )
                 obs_.observe(img)  # warm-up (first-call allocations are not the steady state)
-            # Best of a few runs of the same frame: the machine may be shared, and contention only
-            # ever adds time (as timeit does).
-            best = math.inf
-            for _ in range(_REPEATS):
-                t0 = time.perf_counter()
-                obs = obs_.observe(img)
-                best = min(best, time.perf_counter() - t0)
+            obs, best = _timed_observe(obs_, img)
             times.append(best)
             row: dict[str, Any] = {
                 "condition": cond,
@@ -182,11 +188,7 @@ def _measure_real() -> dict[str, Any]:
                 if obs_ is None:
                     obs_ = observers[v.camera] = TileObserver(v.camera)
                     obs_.observe(img)
-                best = math.inf
-                for _ in range(_REPEATS):
-                    t0 = time.perf_counter()
-                    obs = obs_.observe(img)
-                    best = min(best, time.perf_counter() - t0)
+                obs, best = _timed_observe(obs_, img)
                 times.append(best)
                 if obs is None:
                     reasons[obs_.unreadable_reason] = reasons.get(obs_.unreadable_reason, 0) + 1

@@ -259,11 +259,10 @@ def chessboard_clutter_mask(rot: np.ndarray, phases: tuple[float, float], p: int
     rc, cc = (hr - 1) // 2, (wr - 1) // 2
     # The fold's convention (`fold.fold_mid_tile`): family 1's lines lie at rows rc − P·φ1 mod P,
     # family 2's at columns cc − P·φ2 mod P.
-    fr = np.mod(np.arange(hr) - (rc - p * phases[0]), p)
-    fc = np.mod(np.arange(wr) - (cc - p * phases[1]), p)
-    sr = np.where(np.mod(np.floor((np.arange(hr) - (rc - p * phases[0])) / p), 2) == 0, 1.0, -1.0)
-    sc = np.where(np.mod(np.floor((np.arange(wr) - (cc - p * phases[1])) / p), 2) == 0, 1.0, -1.0)
-    sign = (sr[:, None] * sc[None, :]).astype(np.float32)
+    rows = np.arange(hr) - (rc - p * phases[0])  # from a line of family 1
+    cols = np.arange(wr) - (cc - p * phases[1])
+    fr, fc = np.mod(rows, p), np.mod(cols, p)
+    sign = ((-1.0) ** (np.floor(rows / p)[:, None] + np.floor(cols / p)[None, :])).astype(np.float32)
     band = _CHESS_LINE_BAND_TILES * p
     away = (np.minimum(fr, p - fr) > band)[:, None] & (np.minimum(fc, p - fc) > band)[None, :]
     valid = np.isfinite(rot)

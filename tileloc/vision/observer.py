@@ -126,7 +126,7 @@ class TileObserver:
         # measurement (a camera's height changes slowly), so a camera a few % off its configured
         # scale folds at its own period and needs no second fold.
         self._fold_ratio = 1.0
-        self._windows: dict[tuple[int, int], TileObserver] = {}  # `_window_observer`
+        self._centre: TileObserver | None = None  # `_centre_observer`
 
     def observe(self, gray: np.ndarray, prior: PosePrior | None = None) -> Observation | None:
         """y, bound and diagnostics of the frame `gray` (HxW uint8), or None if it cannot be read.
@@ -190,13 +190,13 @@ class TileObserver:
         differ in residual, moves the scales by far less (text and cables are not periodic).
         """
         whole, _ = self._read(jf, appearance, contrast, None, wide=True)
-        h, w = img.shape
-        x0, y0 = w // 4, h // 4
-        window = self._window_observer(x0, y0)
-        if whole is None or window is None:
+        centre = self._centre_observer()
+        if whole is None or centre is None:
             return None
-        crop = img[y0 : y0 + window.camera.height, x0 : x0 + window.camera.width]
-        part = window._wide_observation(np.ascontiguousarray(crop))
+        h, w = img.shape
+        y0, x0 = h // 4, w // 4
+        crop = img[y0 : y0 + centre.camera.height, x0 : x0 + centre.camera.width]
+        part = centre._wide_observation(np.ascontiguousarray(crop))
         if part is None:
             return None
         q, qc = whole.quality, part.quality
@@ -209,25 +209,22 @@ class TileObserver:
         quality = q | {"geometry_residual_ratio": residual_ratio, "geometry_scale_z": scale_z}
         return Observation(whole.y, whole.bound, quality, whole.mismatch | Mismatch.PERSPECTIVE)
 
-    def _window_observer(self, x0: int, y0: int) -> TileObserver | None:
-        """An observer of the half-size window at (x0, y0) of this camera's view (its pixels seen
-        as they are: the same principal point, scale and lens), made once; None when a half-size
-        window is too small to be a view."""
-        key = (x0, y0)
-        if key not in self._windows:
+    def _centre_observer(self) -> TileObserver | None:
+        """An observer of this camera's centre half (its pixels seen as they are: the same principal
+        point, scale and lens), made once; None when the centre is too small to be a view."""
+        if self._centre is None:
             cam = self.camera
             w, h = cam.width // 2, cam.height // 2
             if min(w, h) < MIN_WINDOW_PX:
                 return None
             cx, cy = cam.centre_px
-            window_cam = replace(cam, width=w, height=h, cx=cx - x0, cy=cy - y0)
-            self._windows[key] = TileObserver(
-                window_cam,
+            self._centre = TileObserver(
+                replace(cam, width=w, height=h, cx=cx - cam.width // 4, cy=cy - cam.height // 4),
                 line_tol_tiles=self.line_tol_tiles,
                 scale_tol=self.setup.scale_tol,
                 appearance=self.appearance,
             )
-        return self._windows[key]
+        return self._centre
 
     def _wide_observation(self, img: np.ndarray) -> Observation | None:
         """The frame's fit with its bound however wide (never to be read: `_geometry_beyond_model`)."""
@@ -318,7 +315,7 @@ class TileObserver:
         ):
             # What lies on a chessboard leaves it unreadable or biases the bands it crosses (a
             # lattice the tests flag): masked, the board around it may be read.
-            masked = self._chessboard_clutter_masked(grid, fam1, fam2, theta0, ratio, ctx)
+            masked = self._chessboard_clutter_masked(grid, fam1, fam2, res, theta0, ratio, ctx)
             if masked is not None:
                 grid, fam1, fam2, res = masked
         if res is None:
@@ -351,19 +348,21 @@ class TileObserver:
         grid: GridFrame,
         fam1: np.ndarray,
         fam2: np.ndarray,
+        first: FrameFit | None,
         theta0: float,
         ratio: float,
         ctx: FrameContext,
     ) -> tuple[GridFrame, np.ndarray, np.ndarray, FrameFit] | None:
         """A chessboard frame unreadable as a whole (or flagged), read with what lies on the board masked
-        (`floor.chessboard_clutter_mask`, at the phases of this fold's fit however wide): the
+        (`floor.chessboard_clutter_mask`, at the phases of this fold's fit `first`, or where it
+        failed, of the same fit with its bound however wide): the
         masked grid, its blocks and its fit; None when nothing was masked or the masked frame is
         no more readable (the frame then goes on as it was, its reasons its own). Text and cables
         on a chessboard are its own two levels in the wrong places, which no level test finds
         (`floor.object_mask`) but the board's picture does.
         """
         tried = len(ctx.unreadable)
-        probe = fit_frame(self.setup, fam1, fam2, theta0, ratio, replace(ctx, wide=True))
+        probe = first or fit_frame(self.setup, fam1, fam2, theta0, ratio, replace(ctx, wide=True))
         if probe is None:
             del ctx.unreadable[tried:]
             return None
