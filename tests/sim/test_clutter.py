@@ -64,3 +64,20 @@ def test_a_short_run_over_clutter_keeps_the_truth_inside() -> None:
     assert m["frames"] > 60
     assert m["enclosure_rate"] == 1.0
     assert m["p95_width_mm"] < 50.0
+
+
+def test_clutter_on_a_chessboard_off_the_model_keeps_the_truth_inside() -> None:
+    """Ten objects on a chessboard floor that differs from the model (the realistic preset's
+    seed 2: scale, lines, light, camera height, late frames), the robot turning on the spot among
+    them: every estimate holds the truth. (A refold at the orientation a failed fit's wide probe
+    measured once read such frames with a bound that did not hold.)"""
+    from tileloc.sim import eval as ev
+    from tileloc.sim.run import run_fast
+
+    cfg = sim_config("realistic", overrides=["world.clutter.count=10"], duration_s=40.0, seed=2)
+    assert cfg.world.tiles.appearance == "mixed"  # seed 2 of mixed: the chessboard
+    log = ev.Log()
+    run_fast(cfg, None, tap=log.tap)
+    m = ev.metrics(log)
+    assert m["frames"] > 1000
+    assert m["enclosure_rate"] == 1.0

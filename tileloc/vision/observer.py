@@ -262,19 +262,6 @@ class TileObserver:
         theta0 = orient.theta_rad
         ratio = self._fold_ratio
         res = self._fold_and_fit(jf, theta0, ratio, ctx)
-        if res is None and not wide:
-            # Clutter's edges (text, a cable) can pull the line evidence's orientation off by more
-            # than the fold tolerates, and the fold at it smears every line: the fit of that fold,
-            # however wide its bound, still measures by how much. Folded again there, the frame
-            # is read with a bound of its own, as any refold's.
-            probe = self._fold_and_fit(jf, theta0, ratio, replace(ctx, wide=True, prior=None))
-            if probe is not None and (
-                abs(probe.heading_correction_rad) > MAX_HEADING_STEP_RAD
-                or abs(probe.scale_ratio / ratio - 1.0) > MAX_FOLD_SCALE_ERROR
-            ):
-                theta0 += probe.heading_correction_rad
-                ratio = _clamp_ratio(probe.scale_ratio)
-                res = self._fold_and_fit(jf, theta0, ratio, ctx)
         if res is None:
             return None, ctx.reason
         if (
